@@ -1,0 +1,54 @@
+# One Makefile for every command. `make demo` and `make test` work on a fresh machine:
+# each creates the venv on first use.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: venv demo test test-fast lint format typecheck openapi migrate serve bench clean
+
+venv: $(STAMP)
+
+# torch goes first, pinned: `torch==2.13.0` resolves to the CPU build on disk, whereas a
+# transitive unpinned `torch` would pull a multi-GB CUDA build.
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+demo: venv
+	$(BIN)/navloc demo
+
+test: venv
+	$(BIN)/pytest $(PYTEST_ARGS)
+
+test-fast: venv
+	$(BIN)/pytest -m 'not slow' $(PYTEST_ARGS)
+
+lint: venv
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: venv
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+typecheck: venv
+	$(BIN)/mypy app ml
+
+openapi: venv
+	$(BIN)/navloc openapi --out openapi/openapi.json
+
+migrate: venv
+	$(BIN)/alembic upgrade head
+
+serve: venv
+	$(BIN)/navloc serve
+
+bench: venv
+	$(BIN)/python bench/ingest.py
+
+clean:
+	rm -rf var .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""navloc web service: drives, uploads, jobs and guidance over HTTP."""

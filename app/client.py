@@ -1,0 +1,61 @@
+"""A phone's side of the upload, for the CLI, the demo and the benchmark: REST + tuspy."""
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import httpx
+from tusclient.client import TusClient
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def create_drive(base_url: str, key: str, body: dict[str, Any]) -> dict[str, Any]:
+    resp = httpx.post(f"{base_url}/v1/drives", json=body, headers=_auth(key), timeout=30)
+    resp.raise_for_status()
+    result: dict[str, Any] = resp.json()
+    return result
+
+
+def get_drive(base_url: str, key: str, drive_id: str) -> dict[str, Any]:
+    resp = httpx.get(f"{base_url}/v1/drives/{drive_id}", headers=_auth(key), timeout=30)
+    resp.raise_for_status()
+    result: dict[str, Any] = resp.json()
+    return result
+
+
+def upload_file(
+    base_url: str,
+    key: str,
+    drive_id: str,
+    kind: str,
+    path: Path,
+    *,
+    chunk_size_bytes: int = 4 << 20,
+    checksum: bool = True,
+) -> str:
+    """Upload one file with tus in chunks; return the upload URL."""
+    client = TusClient(f"{base_url}/v1/uploads", headers=_auth(key))
+    uploader = client.uploader(
+        str(path),
+        chunk_size=chunk_size_bytes,
+        metadata={
+            "drive_id": drive_id,
+            "kind": kind,
+            "filename": path.name,
+            "sha256": file_sha256(path),
+        },
+        upload_checksum=checksum,
+    )
+    uploader.upload()
+    return str(uploader.url)
+
+
+def _auth(key: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"}

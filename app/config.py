@@ -1,0 +1,74 @@
+"""One Settings object for the whole service (env prefix NAVLOC_).
+
+The embedded default keeps everything under ./var: the SQLite file, blobs and partial uploads,
+so `navloc serve` needs no server installed.
+"""
+
+from functools import cached_property
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+GIB = 1024**3
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="NAVLOC_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Field(Path("var"), description="Root of every embedded-default path.")
+    database_url: str = Field(
+        "", description="SQLAlchemy URL; empty means SQLite at <data_dir>/navloc.db."
+    )
+    storage_url: str = Field(
+        "", description="Blob store: file:///path (default <data_dir>/blobs) or s3://bucket/prefix."
+    )
+    upload_dir: Path | None = Field(
+        None, description="Partial tus uploads (default <data_dir>/uploads); local disk."
+    )
+    host: str = Field("127.0.0.1", description="`navloc serve` bind address.")
+    port: int = Field(8000, description="`navloc serve` port.")
+    tus_max_size_bytes: int = Field(8 * GIB, description="Tus-Max-Size: largest upload accepted.")
+    upload_expiry_s: int = Field(
+        24 * 3600, description="An unfinished upload expires this long after its last PATCH."
+    )
+    sweep_interval_s: float = Field(
+        60.0, description="How often the server sweeps expired partial uploads."
+    )
+    max_patch_bytes: int = Field(
+        0, description="Largest body of one PATCH (0: unlimited up to Upload-Length)."
+    )
+    video_max_width_px: int = Field(3840, description="Videos wider than this are refused.")
+    video_max_height_px: int = Field(2160, description="Videos taller than this are refused.")
+    video_max_duration_s: float = Field(
+        3 * 3600, description="Videos longer than this are refused."
+    )
+    probe_timeout_s: float = Field(60.0, description="Wall-clock limit of one video probe.")
+    probe_memory_mb: int = Field(1024, description="Address-space limit of the probe process.")
+    cors_origins: list[str] = Field(
+        default_factory=list, description="Browser origins allowed to call the API (tus-js-client)."
+    )
+    log_level: str = Field("info", description="Log level of the service.")
+
+    @field_validator("tus_max_size_bytes", "upload_expiry_s")
+    @classmethod
+    def _positive(cls, value: int) -> int:
+        if value <= 0:
+            raise ValueError("must be > 0")
+        return value
+
+    @cached_property
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'navloc.db').resolve()}"
+
+    @cached_property
+    def resolved_storage_url(self) -> str:
+        return self.storage_url or (self.data_dir / "blobs").resolve().as_uri()
+
+    @cached_property
+    def resolved_upload_dir(self) -> Path:
+        return (self.upload_dir or self.data_dir / "uploads").resolve()
+
+
+def get_settings() -> Settings:
+    return Settings()

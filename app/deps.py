@@ -1,0 +1,84 @@
+"""Request dependencies as Annotated aliases: session, storage, settings and the caller."""
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Header, Request
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.auth import Principal, authenticate, check_role
+from app.config import Settings
+from app.db import session_scope
+from app.models import Role
+from app.storage import Storage
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_storage(request: Request) -> Storage:
+    storage: Storage = request.app.state.storage
+    return storage
+
+
+def get_sessionmaker(request: Request) -> sessionmaker[Session]:
+    factory: sessionmaker[Session] = request.app.state.sessionmaker
+    return factory
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """One transaction per request: commit on success, roll back on error (DESIGN.md #5)."""
+    session = get_sessionmaker(request)()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+StorageDep = Annotated[Storage, Depends(get_storage)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_sessionmaker)]
+
+
+def _bearer(authorization: str | None, x_api_key: str | None) -> str | None:
+    if x_api_key:
+        return x_api_key.strip()
+    if authorization and authorization.lower().startswith("bearer "):
+        return authorization[7:].strip()
+    return None
+
+
+class RequireRole:
+    """Declares which roles may call a route; admin may call every route of its fleet.
+
+    The route-walk test reads `roles` off each route's dependencies, so every protected
+    route must use exactly one of these.
+    """
+
+    def __init__(self, *roles: Role) -> None:
+        self.roles = frozenset({*roles, Role.admin})
+
+    def __call__(
+        self,
+        factory: SessionFactoryDep,
+        authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
+        x_api_key: Annotated[str | None, Header(include_in_schema=False)] = None,
+    ) -> Principal:
+        # Its own short transaction: a long streaming PATCH must not hold the key row's write.
+        with session_scope(factory) as session:
+            principal = authenticate(session, _bearer(authorization, x_api_key))
+        check_role(principal, self.roles)
+        return principal
+
+
+DeviceAuth = Annotated[Principal, Depends(RequireRole(Role.device))]
+DriverAuth = Annotated[Principal, Depends(RequireRole(Role.driver))]
+AdminAuth = Annotated[Principal, Depends(RequireRole(Role.admin))]
+AnyAuth = Annotated[Principal, Depends(RequireRole(Role.device, Role.driver))]

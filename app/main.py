@@ -1,0 +1,95 @@
+"""create_app(): lifespan (engine, storage, sweeper), routers and problem+json errors."""
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib.metadata import version
+
+from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
+from fastapi.middleware.cors import CORSMiddleware
+
+from app.config import Settings
+from app.db import make_engine, make_sessionmaker
+from app.errors import install_problem_handlers
+from app.routes import drives, health, keys, uploads
+from app.storage import make_storage
+from app.sweep import sweep_expired_uploads
+from app.tus import TUS_EXPOSED_HEADERS, TusHeadersMiddleware
+
+log = logging.getLogger(__name__)
+
+# Routes callable without a key: health for load balancers, tus OPTIONS for capability
+# discovery (it reveals only server limits), and the API docs.
+PUBLIC_ROUTES = frozenset(
+    {
+        ("GET", "/v1/health"),
+        ("OPTIONS", "/v1/uploads"),
+        ("OPTIONS", "/v1/uploads/{upload_id}"),
+        ("GET", "/openapi.json"),
+        ("GET", "/docs"),
+        ("HEAD", "/docs"),
+        ("GET", "/docs/oauth2-redirect"),
+        ("GET", "/redoc"),
+        ("HEAD", "/openapi.json"),
+        ("HEAD", "/docs/oauth2-redirect"),
+        ("HEAD", "/redoc"),
+    }
+)
+
+
+async def _sweep_forever(app: FastAPI, interval_s: float) -> None:
+    settings: Settings = app.state.settings
+    while True:
+        await asyncio.sleep(interval_s)
+        try:
+            await run_in_threadpool(
+                sweep_expired_uploads, app.state.sessionmaker, settings.resolved_upload_dir
+            )
+        except Exception:
+            log.exception("upload sweep failed")
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    settings.resolved_upload_dir.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(settings.resolved_database_url)
+    app.state.engine = engine
+    app.state.sessionmaker = make_sessionmaker(engine)
+    app.state.storage = make_storage(settings.resolved_storage_url)
+    sweeper = asyncio.create_task(_sweep_forever(app, settings.sweep_interval_s))
+    try:
+        yield
+    finally:
+        sweeper.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await sweeper
+        engine.dispose()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    app = FastAPI(
+        title="navloc",
+        version=version("navloc"),
+        summary="Drive ingestion, maps, training and guidance from a phone camera.",
+        lifespan=_lifespan,
+    )
+    app.state.settings = settings
+    install_problem_handlers(app)
+    app.add_middleware(TusHeadersMiddleware)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["*"],
+            allow_headers=["*"],
+            expose_headers=TUS_EXPOSED_HEADERS,
+        )
+    for module in (health, keys, drives, uploads):
+        app.include_router(module.router)
+    return app

@@ -1,0 +1,116 @@
+"""/v1/drives: a phone creates a drive, then uploads its files; admins list and delete."""
+
+from datetime import datetime
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
+from sqlalchemy import and_, or_, select
+from sqlalchemy.orm import selectinload
+
+from app.deps import AdminAuth, DeviceAuth, SessionDep, SettingsDep, StorageDep
+from app.drives import decode_cursor, delete_drive, drive_read, encode_cursor, get_drive
+from app.errors import Problem
+from app.models import Drive, DriveState
+from app.schemas import DriveCreate, DrivePage, DriveRead
+
+router = APIRouter(prefix="/v1/drives", tags=["drives"])
+
+
+@router.post("", status_code=201, response_model=DriveRead, summary="Create a drive")
+def create_drive(body: DriveCreate, principal: DeviceAuth, session: SessionDep) -> DriveRead:
+    offset = body.started_at.utcoffset()
+    drive = Drive(
+        fleet_id=principal.fleet_id,
+        device_id=body.device_id,
+        started_at=body.started_at,
+        started_at_utcoffset_min=int(offset.total_seconds() // 60) if offset else 0,
+        camera=body.camera.model_dump(mode="json", exclude_none=True),
+        labels=body.labels,
+        state=DriveState.created.value,
+    )
+    session.add(drive)
+    session.flush()
+    return drive_read(get_drive(session, principal.fleet_id, drive.id))
+
+
+def _label_filter(label: str) -> tuple[str, str]:
+    key, sep, value = label.partition(":")
+    if not sep or not key:
+        raise Problem(
+            400,
+            "invalid_label_filter",
+            f"label filter {label!r} is not key:value.",
+            fix="Filter by label as `label=key:value`.",
+            field="label",
+        )
+    return key, value
+
+
+@router.get("", response_model=DrivePage, summary="List drives, newest first")
+def list_drives(
+    principal: DeviceAuth,
+    session: SessionDep,
+    state: DriveState | None = None,
+    device_id: str | None = None,
+    label: Annotated[list[str] | None, Query(description="key:value; repeat to AND")] = None,
+    started_after: datetime | None = None,
+    started_before: datetime | None = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    cursor: str | None = None,
+) -> DrivePage:
+    query = select(Drive).where(Drive.fleet_id == principal.fleet_id)
+    if state is not None:
+        query = query.where(Drive.state == state.value)
+    if device_id is not None:
+        query = query.where(Drive.device_id == device_id)
+    for moment, name in ((started_after, "started_after"), (started_before, "started_before")):
+        if moment is not None and moment.tzinfo is None:
+            raise Problem(
+                400,
+                "naive_datetime",
+                f"{name} has no time zone.",
+                fix="Give an ISO 8601 time with Z or an offset, e.g. 2026-01-01T00:00:00Z.",
+                field=name,
+            )
+    if started_after is not None:
+        query = query.where(Drive.started_at >= started_after)
+    if started_before is not None:
+        query = query.where(Drive.started_at < started_before)
+    if cursor is not None:
+        created_at, drive_id = decode_cursor(cursor)
+        query = query.where(
+            or_(
+                Drive.created_at < created_at,
+                and_(Drive.created_at == created_at, Drive.id < drive_id),
+            )
+        )
+    for key, value in (_label_filter(item) for item in label or []):
+        query = query.where(Drive.labels[key].as_string() == value)
+    query = query.order_by(Drive.created_at.desc(), Drive.id.desc()).options(
+        selectinload(Drive.files), selectinload(Drive.uploads)
+    )
+    items = list(session.scalars(query.limit(limit + 1)).all())
+    more = len(items) > limit
+    items = items[:limit]
+    return DrivePage(
+        items=[drive_read(d) for d in items],
+        next_cursor=encode_cursor(items[-1]) if more and items else None,
+    )
+
+
+@router.get("/{drive_id}", response_model=DriveRead, summary="A drive with its files and uploads")
+def read_drive(drive_id: str, principal: DeviceAuth, session: SessionDep) -> DriveRead:
+    return drive_read(get_drive(session, principal.fleet_id, drive_id))
+
+
+@router.delete("/{drive_id}", status_code=204, summary="Delete a drive and its unshared blobs")
+def remove_drive(
+    drive_id: str,
+    principal: AdminAuth,
+    session: SessionDep,
+    storage: StorageDep,
+    settings: SettingsDep,
+) -> Response:
+    drive = get_drive(session, principal.fleet_id, drive_id)
+    delete_drive(session, storage, str(settings.resolved_upload_dir), drive)
+    return Response(status_code=204)

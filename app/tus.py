@@ -1,0 +1,273 @@
+"""The tus 1.0.0 resumable-upload protocol: headers, metadata, locking and body streaming.
+
+Core, creation, creation-with-upload, checksum (sha1, sha256), termination and expiration.
+https://tus.io/protocols/resumable-upload
+"""
+
+import base64
+import binascii
+import fcntl
+import hashlib
+import os
+import re
+from collections.abc import AsyncIterator, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime
+from email.utils import format_datetime
+from pathlib import Path
+from typing import Any
+
+import anyio
+from starlette.requests import ClientDisconnect
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.errors import Problem
+
+TUS_VERSION = "1.0.0"
+TUS_EXTENSIONS = "creation,creation-with-upload,termination,checksum,expiration"
+CHECKSUM_ALGORITHMS = ("sha1", "sha256")
+OFFSET_CONTENT_TYPE = "application/offset+octet-stream"
+TUS_EXPOSED_HEADERS = [
+    "Location",
+    "Upload-Offset",
+    "Upload-Length",
+    "Upload-Metadata",
+    "Upload-Expires",
+    "Tus-Resumable",
+    "Tus-Version",
+    "Tus-Extension",
+    "Tus-Max-Size",
+    "Tus-Checksum-Algorithm",
+]
+# Bytes buffered before one write(): large enough for few syscalls, small enough to bound memory.
+WRITE_BUFFER_BYTES = 1 << 20
+_SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")
+
+
+def http_date(moment: datetime) -> str:
+    return format_datetime(moment, usegmt=True)
+
+
+def check_tus_resumable(value: str | None) -> None:
+    if value != TUS_VERSION:
+        raise Problem(
+            412,
+            "tus_version_unsupported",
+            f"Tus-Resumable {value!r} is not supported; this server speaks tus {TUS_VERSION}.",
+            fix=f"Send the header `Tus-Resumable: {TUS_VERSION}` with every tus request.",
+            field="Tus-Resumable",
+            headers={"Tus-Version": TUS_VERSION},
+        )
+
+
+def parse_metadata(header: str | None) -> dict[str, str]:
+    """`Upload-Metadata: key base64value, key2 base64value2` -> {key: decoded value}."""
+    result: dict[str, str] = {}
+    if not header:
+        return result
+    for pair in header.split(","):
+        parts = pair.strip().split(" ")
+        key = parts[0]
+        if not key or len(parts) > 2 or key in result:
+            raise Problem(
+                400,
+                "invalid_metadata",
+                f"Upload-Metadata pair {pair.strip()!r} is malformed or repeated.",
+                fix="Send comma-separated `key base64(value)` pairs, each key once.",
+                field="Upload-Metadata",
+            )
+        try:
+            result[key] = (
+                base64.b64decode(parts[1], validate=True).decode() if len(parts) == 2 else ""
+            )
+        except (binascii.Error, UnicodeDecodeError) as exc:
+            raise Problem(
+                400,
+                "invalid_metadata",
+                f"Upload-Metadata value of {key!r} is not base64 of UTF-8 text.",
+                fix="Base64-encode each metadata value.",
+                field=f"Upload-Metadata.{key}",
+            ) from exc
+    return result
+
+
+def check_sha256_hex(value: str, field: str) -> str:
+    value = value.strip().lower()
+    if not _SHA256_HEX.match(value):
+        raise Problem(
+            400,
+            "invalid_sha256",
+            f"{field} must be the whole file's SHA-256 as 64 hex digits.",
+            fix="Compute sha256 over the whole file and send it hex-encoded in metadata `sha256`.",
+            field=field,
+        )
+    return value
+
+
+def parse_int_header(value: str | None, name: str, *, required: bool = True) -> int | None:
+    if value is None:
+        if not required:
+            return None
+        raise Problem(
+            400,
+            f"missing_{name.lower().replace('-', '_')}",
+            f"The {name} header is required.",
+            fix=f"Send {name} as a non-negative integer.",
+            field=name,
+        )
+    if not value.isdigit():
+        raise Problem(
+            400,
+            f"invalid_{name.lower().replace('-', '_')}",
+            f"{name} {value!r} is not a non-negative integer.",
+            fix=f"Send {name} as a non-negative integer.",
+            field=name,
+        )
+    return int(value)
+
+
+@dataclass(frozen=True)
+class Checksum:
+    algorithm: str
+    digest: bytes
+
+    def new_hasher(self) -> "hashlib._Hash":
+        return hashlib.new(self.algorithm)
+
+
+def parse_checksum(header: str | None) -> Checksum | None:
+    if header is None:
+        return None
+    parts = header.strip().split(" ")
+    if len(parts) != 2 or parts[0] not in CHECKSUM_ALGORITHMS:
+        raise Problem(
+            400,
+            "unsupported_checksum",
+            f"Upload-Checksum {header!r}: the algorithm must be sha1 or sha256.",
+            fix="Send `Upload-Checksum: sha1|sha256 <base64 digest of this request's body>`.",
+            field="Upload-Checksum",
+        )
+    try:
+        digest = base64.b64decode(parts[1], validate=True)
+    except binascii.Error as exc:
+        raise Problem(
+            400,
+            "invalid_checksum",
+            "Upload-Checksum digest is not base64.",
+            fix="Base64-encode the raw digest bytes.",
+            field="Upload-Checksum",
+        ) from exc
+    return Checksum(parts[0], digest)
+
+
+def partial_paths(root: str | Path, upload_id: str) -> list[Path]:
+    """The partial data file and its lock file."""
+    base = Path(root) / upload_id[:2]
+    return [base / f"{upload_id}.part", base / f"{upload_id}.lock"]
+
+
+@contextmanager
+def upload_lock(root: Path, upload_id: str) -> Iterator[None]:
+    """Exclusive, non-blocking lock on one upload, across processes on this machine.
+
+    A second concurrent PATCH is refused (423) rather than queued, so two writers can never
+    interleave bytes in one file.
+    """
+    lock_path = partial_paths(root, upload_id)[1]
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as exc:
+            raise Problem(
+                423,
+                "upload_locked",
+                "Another request is writing to this upload right now.",
+                fix="Wait for the other PATCH to end, then HEAD for the offset and resume.",
+                field="upload_id",
+            ) from exc
+        yield
+    finally:
+        os.close(fd)
+
+
+@dataclass
+class BodyResult:
+    written_bytes: int
+    disconnected: bool
+    overflow: bool
+
+
+async def stream_body_to_file(
+    chunks: AsyncIterator[bytes],
+    path: Path,
+    offset: int,
+    max_bytes: int,
+    hashers: list[Any],
+) -> BodyResult:
+    """Append the request body to `path` at `offset`, at most `max_bytes`, updating hashers.
+
+    Memory stays bounded: uvicorn pauses reading the socket while its buffer is full, and we
+    hold at most WRITE_BUFFER_BYTES here.
+    """
+    written = 0
+    overflow = False
+    disconnected = False
+    buffer = bytearray()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        os.ftruncate(fd, offset)  # drop bytes past the committed offset (a crash mid-PATCH)
+        os.lseek(fd, offset, os.SEEK_SET)
+        try:
+            async for chunk in chunks:
+                if written + len(buffer) + len(chunk) > max_bytes:
+                    overflow = True
+                    break
+                buffer += chunk
+                if len(buffer) >= WRITE_BUFFER_BYTES:
+                    written += _flush(fd, buffer, hashers)
+        except ClientDisconnect:
+            disconnected = True
+        if not overflow:
+            written += _flush(fd, buffer, hashers)
+        # Durable before we report the new offset; off the event loop, it can take a while.
+        await anyio.to_thread.run_sync(os.fsync, fd)
+    finally:
+        os.close(fd)
+    return BodyResult(written, disconnected, overflow)
+
+
+def _flush(fd: int, buffer: bytearray, hashers: list[Any]) -> int:
+    size = len(buffer)
+    with memoryview(buffer) as view:
+        for hasher in hashers:
+            hasher.update(view)
+        pos = 0
+        while pos < size:
+            pos += os.write(fd, view[pos:])
+    del buffer[:]
+    return size
+
+
+class TusHeadersMiddleware:
+    """Adds `Tus-Resumable` to every response under the uploads prefix, errors included."""
+
+    def __init__(self, app: ASGIApp, prefix: str = "/v1/uploads") -> None:
+        self.app = app
+        self.prefix = prefix
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not scope["path"].startswith(self.prefix):
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_header(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                headers.append((b"tus-resumable", TUS_VERSION.encode()))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_with_header)
