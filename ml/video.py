@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from fractions import Fraction
 from pathlib import Path
-from typing import TYPE_CHECKING, BinaryIO, Final
+from typing import TYPE_CHECKING, BinaryIO, Final, NamedTuple
 
 if TYPE_CHECKING:
     import numpy as np
@@ -198,8 +198,13 @@ def _read_vint(buf: bytes, pos: int, *, keep_marker: bool) -> tuple[int, int] | 
     return value, length
 
 
-def _read_ebml_element(buf: bytes, pos: int) -> tuple[bytes, int, int | None] | None:
-    """(element id bytes, data start, data size or None when 'unknown size') at pos."""
+class _EbmlElement(NamedTuple):
+    element_id: bytes
+    data_start: int
+    data_size: int | None  # None: 'unknown size', written by live recorders
+
+
+def _read_ebml_element(buf: bytes, pos: int) -> _EbmlElement | None:
     element_id = _read_vint(buf, pos, keep_marker=True)
     if element_id is None:
         return None
@@ -209,22 +214,24 @@ def _read_ebml_element(buf: bytes, pos: int) -> tuple[bytes, int, int | None] | 
         return None
     size_value, size_len = size
     unknown = size_value == (1 << (7 * size_len)) - 1
-    return buf[pos : pos + id_len], pos + id_len + size_len, None if unknown else size_value
+    return _EbmlElement(
+        buf[pos : pos + id_len], pos + id_len + size_len, None if unknown else size_value
+    )
 
 
 def _ebml_doctype(head: bytes) -> str | None:
     header = _read_ebml_element(head, 0)
-    if header is None or header[0] != _EBML_MAGIC or header[2] is None:
+    if header is None or header.element_id != _EBML_MAGIC or header.data_size is None:
         return None
-    pos, end = header[1], min(len(head), header[1] + header[2])
+    pos, end = header.data_start, min(len(head), header.data_start + header.data_size)
     while pos < end:
         child = _read_ebml_element(head, pos)
-        if child is None or child[2] is None:
+        if child is None or child.data_size is None:
             return None
-        child_id, data_start, data_size = child
-        if child_id == _EBML_DOCTYPE_ID:
-            return head[data_start : data_start + data_size].decode("ascii", "replace")
-        pos = data_start + data_size
+        child_end = child.data_start + child.data_size
+        if child.element_id == _EBML_DOCTYPE_ID:
+            return head[child.data_start : child_end].decode("ascii", "replace")
+        pos = child_end
     return None
 
 
@@ -471,17 +478,16 @@ def _mp4_box_size(header: bytes, bytes_left: int) -> tuple[bytes, int] | None:
 
 def _mkv_layout_problem(head: bytes, file_size: int) -> str | None:
     header = _read_ebml_element(head, 0)
-    if header is None or header[2] is None:
+    if header is None or header.data_size is None:
         return None
-    segment = _read_ebml_element(head, header[1] + header[2])
+    segment = _read_ebml_element(head, header.data_start + header.data_size)
     # Live writers (browser MediaRecorder) leave the size 'unknown'; nothing to compare then.
-    if segment is None or segment[0] != _MKV_SEGMENT_ID or segment[2] is None:
+    if segment is None or segment.element_id != _MKV_SEGMENT_ID or segment.data_size is None:
         return None
-    _, data_start, data_size = segment
-    if data_start + data_size > file_size:
+    if segment.data_start + segment.data_size > file_size:
         return (
-            f"the Matroska segment declares {data_size} bytes but only "
-            f"{file_size - data_start} are present: the file was cut off"
+            f"the Matroska segment declares {segment.data_size} bytes but only "
+            f"{file_size - segment.data_start} are present: the file was cut off"
         )
     return None
 
@@ -578,13 +584,13 @@ class _DemuxTally:
     first_pts: int | None = None
     end_pts: int | None = None
 
-    def watch(self, packets: Iterator[Packet]) -> Iterator[Packet]:
+    def watch(self, packets: Iterator[Packet[VideoStream]]) -> Iterator[Packet[VideoStream]]:
         for packet in packets:
             if packet.size:  # the empty packet at EOF only flushes the decoder
                 self._count(packet)
             yield packet
 
-    def _count(self, packet: Packet) -> None:
+    def _count(self, packet: Packet[VideoStream]) -> None:
         self.packets += 1
         self.corrupt += packet.is_corrupt
         if packet.pts is None:
@@ -612,7 +618,7 @@ def _scan_timing(
     return _Timing(fps, duration_s, tally.packets, True, None)
 
 
-def _first_frame(stream: VideoStream, packets: Iterator[Packet]) -> tuple[VideoFrame | None, str]:
+def _first_frame(stream: VideoStream, packets: Iterator[Packet[VideoStream]]) -> tuple[VideoFrame | None, str]:
     """Decode until one frame comes out; (frame, '') or (None, why not)."""
     import av
 
