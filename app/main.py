@@ -3,13 +3,15 @@
 import asyncio
 import contextlib
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator, Sequence
 from contextlib import asynccontextmanager
 from importlib.metadata import version
 
 from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.routing import APIRoute
+from starlette.routing import BaseRoute
 
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker
@@ -93,3 +95,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (health, keys, drives, uploads):
         app.include_router(module.router)
     return app
+
+
+def iter_api_routes(routes: Sequence[BaseRoute]) -> Iterator[APIRoute]:
+    """Every APIRoute, also those inside included routers (FastAPI >= 0.16x nests them).
+
+    Our routers carry their full prefix themselves and are included without one, so each
+    route's `path` is the path clients call.
+    """
+    for route in routes:
+        if isinstance(route, APIRoute):
+            yield route
+        nested = getattr(route, "original_router", None)
+        if nested is not None:
+            yield from iter_api_routes(nested.routes)

@@ -112,7 +112,9 @@ def new_fleet(settings: Settings) -> FleetKeys:
     with session_scope(make_sessionmaker(engine)) as session:
         fleet = get_or_create_fleet(session, f"fleet-{uuid.uuid4().hex[:8]}")
         keys = {role: create_key(session, fleet, role)[1] for role in Role}
-        result = FleetKeys(fleet.name, fleet.id, keys[Role.admin], keys[Role.device], keys[Role.driver])
+        result = FleetKeys(
+            fleet.name, fleet.id, keys[Role.admin], keys[Role.device], keys[Role.driver]
+        )
     engine.dispose()
     return result
 

@@ -1,0 +1,179 @@
+"""Every route of the app: 401 without a key, 403 for a wrong role, 404 for another fleet."""
+
+import base64
+import hashlib
+from typing import Any
+
+import httpx
+import pytest
+from fastapi.routing import APIRoute
+from sqlalchemy import select
+
+from app.config import Settings
+from app.deps import RequireRole
+from app.main import PUBLIC_ROUTES, create_app, iter_api_routes
+from app.models import ApiKey, Role
+from tests.conftest import FleetKeys, drive_body
+
+TUS = {"Tus-Resumable": "1.0.0"}
+
+
+def _roles(route: APIRoute) -> frozenset[Role] | None:
+    found = []
+    stack = list(route.dependant.dependencies)
+    while stack:
+        dep = stack.pop()
+        if isinstance(dep.call, RequireRole):
+            found.append(dep.call.roles)
+        stack.extend(dep.dependencies)
+    assert len(found) <= 1, f"{route.path} declares its roles more than once"
+    return found[0] if found else None
+
+
+def _routes(settings: Settings) -> list[tuple[str, str, APIRoute]]:
+    app = create_app(settings)
+    return [
+        (method, route.path, route)
+        for route in iter_api_routes(app.routes)
+        for method in sorted(route.methods)
+    ]
+
+
+def _objects(http: httpx.Client, fleet: FleetKeys) -> dict[str, str]:
+    """One object of each kind in `fleet`, to fill path parameters."""
+    drive = http.post("/v1/drives", json=drive_body(), headers=fleet.headers()).json()
+    meta = ",".join(
+        f"{k} {base64.b64encode(v.encode()).decode()}"
+        for k, v in {
+            "drive_id": drive["id"],
+            "kind": "gps",
+            "filename": "a.gpx",
+            "sha256": hashlib.sha256(b"x").hexdigest(),
+        }.items()
+    )
+    resp = http.post(
+        "/v1/uploads",
+        headers={**fleet.headers(), **TUS, "Upload-Length": "10", "Upload-Metadata": meta},
+    )
+    assert resp.status_code == 201, resp.text
+    keys = http.get("/v1/keys", headers=fleet.headers("admin")).json()
+    return {
+        "drive_id": drive["id"],
+        "upload_id": resp.headers["Location"].rsplit("/", 1)[1],
+        "key_id": next(k["id"] for k in keys if k["role"] == "driver"),
+    }
+
+
+def _call(
+    http: httpx.Client, method: str, path: str, params: dict[str, str], key: str | None
+) -> httpx.Response:
+    url = path.format(**params)
+    headers: dict[str, str] = {**TUS, "Upload-Offset": "0"}
+    if key:
+        headers["Authorization"] = f"Bearer {key}"
+    body: dict[str, Any] | None = None
+    if method == "POST" and path == "/v1/drives":
+        body = drive_body()
+    elif method == "POST" and path == "/v1/keys":
+        body = {"role": "device"}
+    if method == "PATCH":
+        headers["Content-Type"] = "application/offset+octet-stream"
+        return http.request(method, url, headers=headers, content=b"")
+    return http.request(method, url, headers=headers, json=body)
+
+
+def test_every_route_checks_key_role_and_fleet(
+    settings: Settings, http: httpx.Client, fleet: FleetKeys, other_fleet: FleetKeys
+) -> None:
+    params = _objects(http, fleet)
+    walked = 0
+    for method, path, route in _routes(settings):
+        roles = _roles(route)
+        if (method, path) in PUBLIC_ROUTES:
+            assert roles is None, f"{method} {path} is public but declares roles"
+            continue
+        assert roles is not None, f"{method} {path} declares no role"
+        walked += 1
+
+        resp = _call(http, method, path, params, None)
+        assert resp.status_code == 401, (method, path, resp.text)
+        if method != "HEAD":
+            assert resp.headers["content-type"] == "application/problem+json"
+            assert resp.json()["field"] == "Authorization"
+
+        for role in set(Role) - roles:
+            resp = _call(http, method, path, params, getattr(fleet, role.value))
+            assert resp.status_code == 403, (method, path, role, resp.text)
+
+        if route.dependant.path_params:
+            for role in roles:
+                resp = _call(http, method, path, params, getattr(other_fleet, role.value))
+                assert resp.status_code == 404, (method, path, role, resp.text)
+    assert walked >= 10
+
+
+def test_fleet_objects_stay_after_the_walk(
+    http: httpx.Client, fleet: FleetKeys, other_fleet: FleetKeys
+) -> None:
+    params = _objects(http, fleet)
+    listing = http.get("/v1/drives", headers=other_fleet.headers()).json()
+    assert params["drive_id"] not in {d["id"] for d in listing["items"]}
+    assert (
+        http.delete(
+            f"/v1/drives/{params['drive_id']}", headers=other_fleet.headers("admin")
+        ).status_code
+        == 404
+    )
+    assert http.get(f"/v1/drives/{params['drive_id']}", headers=fleet.headers()).status_code == 200
+
+
+def test_keys_are_stored_hashed_and_shown_once(http: httpx.Client, fleet: FleetKeys, db) -> None:  # type: ignore[no-untyped-def]
+    resp = http.post(
+        "/v1/keys", json={"role": "driver", "name": "car 7"}, headers=fleet.headers("admin")
+    )
+    assert resp.status_code == 201
+    created = resp.json()
+    plaintext = created["key"]
+    row = db.scalar(select(ApiKey).where(ApiKey.id == created["id"]))
+    assert row is not None and plaintext not in (row.secret_sha256, row.prefix)
+    assert row.secret_sha256 == hashlib.sha256(plaintext.split("_", 2)[2].encode()).hexdigest()
+    listed = http.get("/v1/keys", headers=fleet.headers("admin")).json()
+    assert all("key" not in k for k in listed)
+    me = http.get("/v1/me", headers={"Authorization": f"Bearer {plaintext}"})
+    assert me.json()["role"] == "driver" and me.json()["fleet_name"] == fleet.name
+
+
+def test_revoked_key_is_refused(http: httpx.Client, fleet: FleetKeys) -> None:
+    created = http.post("/v1/keys", json={"role": "device"}, headers=fleet.headers("admin")).json()
+    auth = {"Authorization": f"Bearer {created['key']}"}
+    assert http.get("/v1/drives", headers=auth).status_code == 200
+    assert (
+        http.delete(f"/v1/keys/{created['id']}", headers=fleet.headers("admin")).status_code == 204
+    )
+    resp = http.get("/v1/drives", headers=auth)
+    assert resp.status_code == 401 and resp.json()["code"] == "invalid_api_key"
+
+
+@pytest.mark.parametrize(
+    "header",
+    [
+        {"Authorization": "Bearer nvl_nothere_abc"},
+        {"Authorization": "Bearer garbage"},
+        {"X-API-Key": "nvl_x_y"},
+        {"Authorization": "Basic dXNlcjpwYXNz"},
+    ],
+)
+def test_bad_keys_get_401(http: httpx.Client, header: dict[str, str]) -> None:
+    resp = http.get("/v1/drives", headers=header)
+    assert resp.status_code == 401
+    assert resp.headers["www-authenticate"].startswith("Bearer")
+
+
+def test_x_api_key_header_works(http: httpx.Client, fleet: FleetKeys) -> None:
+    assert http.get("/v1/me", headers={"X-API-Key": fleet.driver}).json()["role"] == "driver"
+
+
+def test_admin_cannot_revoke_its_own_key(http: httpx.Client, fleet: FleetKeys) -> None:
+    me = http.get("/v1/me", headers=fleet.headers("admin")).json()
+    resp = http.delete(f"/v1/keys/{me['key_id']}", headers=fleet.headers("admin"))
+    assert resp.status_code == 409
