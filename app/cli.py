@@ -22,13 +22,21 @@ app.add_typer(uploads_app, name="uploads")
 console = Console()
 
 
+def _alembic_ini() -> Path:
+    """The source tree's alembic.ini, or the working directory's (an installed image)."""
+    for candidate in (Path(__file__).resolve().parent.parent, Path.cwd()):
+        if (candidate / "alembic.ini").is_file():
+            return candidate / "alembic.ini"
+    raise typer.BadParameter("alembic.ini not found; run from the navloc checkout")
+
+
 def migrate(settings: Settings, revision: str = "head") -> None:
     """Bring the schema to `revision` (Alembic)."""
     from alembic import command
     from alembic.config import Config
 
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    cfg = Config(str(Path(__file__).resolve().parent.parent / "alembic.ini"))
+    cfg = Config(str(_alembic_ini()))
     cfg.set_main_option("sqlalchemy.url", settings.resolved_database_url)
     cfg.attributes["configure_logger"] = False
     command.upgrade(cfg, revision)

@@ -21,7 +21,7 @@ class Settings(BaseSettings):
         "", description="SQLAlchemy URL; empty means SQLite at <data_dir>/navloc.db."
     )
     storage_url: str = Field(
-        "", description="Blob store: file:///path (default <data_dir>/blobs) or s3://bucket/prefix."
+        "", description="Blob store as a file:/// URL (default <data_dir>/blobs)."
     )
     upload_dir: Path | None = Field(
         None, description="Partial tus uploads (default <data_dir>/uploads); local disk."
@@ -34,6 +34,9 @@ class Settings(BaseSettings):
     )
     sweep_interval_s: float = Field(
         60.0, description="How often the server sweeps expired partial uploads."
+    )
+    gps_max_size_bytes: int = Field(
+        256 * 1024**2, description="GPS files larger than this are refused at creation."
     )
     max_patch_bytes: int = Field(
         0, description="Largest body of one PATCH (0: unlimited up to Upload-Length)."

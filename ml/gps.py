@@ -218,7 +218,7 @@ def _check_coordinates(lat_deg: np.ndarray, lon_deg: np.ndarray, where: Sequence
     i = int(np.argmax(bad))
     raise GpsError(
         "coordinates_out_of_range",
-        f"{where[i]}: lat={lat_deg[i]!r}, lon={lon_deg[i]!r} is outside "
+        f"{where[i]}: lat={float(lat_deg[i])!r}, lon={float(lon_deg[i])!r} is outside "
         "lat -90..90 / lon -180..180",
         "Check that latitude and longitude are decimal degrees (WGS84) and not swapped.",
     )
@@ -231,7 +231,7 @@ def _check_time_range(t_s: np.ndarray, where: Sequence[str]) -> None:
     i = int(np.argmax(bad))
     raise GpsError(
         "time_out_of_range",
-        f"{where[i]}: time {t_s[i]!r} s is not between 1980 and 2100",
+        f"{where[i]}: time {float(t_s[i])!r} s is not between 1980 and 2100",
         "Write times as Unix seconds (not milliseconds) or ISO 8601, and check the clock.",
     )
 
@@ -259,10 +259,12 @@ def _check_time_order(
             "Upload one drive per file with points in recording order; merged or edited "
             "tracks must be sorted by time.",
         )
+    here = f"{float(lat_deg[i])!r}, {float(lon_deg[i])!r}"
+    before = f"{float(lat_deg[i - 1])!r}, {float(lon_deg[i - 1])!r}"
     raise GpsError(
         "duplicate_time",
         f"{where[i]}: same time {_iso(t_s[i])} as {where[i - 1]} but a different "
-        f"position ({lat_deg[i]!r}, {lon_deg[i]!r} vs {lat_deg[i - 1]!r}, {lon_deg[i - 1]!r})",
+        f"position ({here} vs {before})",
         "Remove one of the two points, or log with sub-second timestamps.",
     )
 
@@ -468,7 +470,10 @@ def _add_gpx_point(rows: _Rows, where: str, point: Any) -> None:
         float(point.latitude),
         float(point.longitude),
         alt_m=_float_or_nan(point.elevation),
-        speed_mps=_first_finite(_float_or_nan(point.speed), extras.get("speed", _NAN)),
+        # rtept/wpt have no <speed> in gpxpy's model, only trkpt does (GPX 1.0).
+        speed_mps=_first_finite(
+            _float_or_nan(getattr(point, "speed", None)), extras.get("speed", _NAN)
+        ),
         bearing_deg=_first_finite(
             _float_or_nan(getattr(point, "course", None)), extras.get("bearing", _NAN)
         ),
@@ -502,6 +507,10 @@ def _gpx_extension_key(tag: str) -> str | None:
 # --------------------------------------------------------------------------- NMEA
 
 
+_NMEA_FIX_TYPES = ("RMC", "GGA")
+_NMEA_SHAPE_RE = re.compile(r"\$[A-Z]{5},[^*]*\*[0-9A-Fa-f]{2}$")
+
+
 @dataclass
 class _NmeaFix:
     where: str
@@ -529,7 +538,7 @@ def _parse_nmea(data: bytes) -> _Rows:
     fixes: list[_NmeaFix] = []
     for lineno, line in enumerate(_decode_utf8(data).splitlines(), 1):
         start = line.find("$")
-        if start < 0 or not line.strip():
+        if start < 0:
             continue
         fix = _nmea_line_fix(line[start:].strip(), f"line {lineno}", stats)
         if fix is not None:
@@ -541,7 +550,14 @@ def _parse_nmea(data: bytes) -> _Rows:
             f"{stats.first_skipped or 'none'})",
             "Upload the raw NMEA log ($GPRMC/$GPGGA lines with checksums).",
         )
-    if fixes and stats.rmc_dates == 0:
+    if not fixes:
+        raise GpsError(
+            "too_few_points",
+            f"none of the {stats.sentences} NMEA sentences is a valid RMC/GGA fix "
+            "(void RMC or GGA without fix only)",
+            "Start recording after the receiver has a GPS fix.",
+        )
+    if stats.rmc_dates == 0:
         raise GpsError(
             "no_timestamps",
             f"the NMEA log has {stats.gga_fixes} GGA fixes but no RMC sentence with a date, "
@@ -553,6 +569,10 @@ def _parse_nmea(data: bytes) -> _Rows:
 
 
 def _nmea_line_fix(sentence: str, where: str, stats: _NmeaStats) -> _NmeaFix | None:
+    # Phones log 5-10 GSV/GSA/VTG sentences per epoch; decoding them would only be discarded.
+    if sentence[3:6] not in _NMEA_FIX_TYPES and _NMEA_SHAPE_RE.match(sentence):
+        stats.sentences += 1
+        return None
     try:
         msg = pynmea2.parse(sentence)
         stats.sentences += 1
@@ -565,8 +585,16 @@ def _nmea_line_fix(sentence: str, where: str, stats: _NmeaStats) -> _NmeaFix | N
         # pynmea2 decodes fields lazily, so a bad field surfaces as ValueError here.
         stats.skipped += 1
         if not stats.first_skipped:
-            stats.first_skipped = f"{where}: {exc}"
+            stats.first_skipped = f"{where}: {_exception_reason(exc)}"
         return None
+
+
+def _exception_reason(exc: Exception) -> str:
+    # pynmea2 packs (message, fields) into one tuple argument; the fields are noise here.
+    reason: Any = exc.args[0] if exc.args else type(exc).__name__
+    while isinstance(reason, tuple) and reason:
+        reason = reason[0]
+    return str(reason)
 
 
 def _nmea_lat_lon(msg: Any) -> tuple[float, float] | None:
@@ -819,6 +847,10 @@ _GEOJSON_SPEED_KEYS = ("speed_mps", "speed")
 _GEOJSON_BEARING_KEYS = ("bearing_deg", "bearing", "course", "heading")
 _GEOJSON_ACCURACY_KEYS = ("accuracy_m", "accuracy")
 _GEOJSON_GEOMETRIES = ("Point", "LineString", "MultiLineString", "MultiPoint")
+_GEOJSON_FIX = (
+    "Export standard GeoJSON: Point features with properties.time, or LineString features "
+    "with properties.coordTimes; coordinates are [lon, lat(, alt)] numbers."
+)
 
 
 def _parse_geojson(data: bytes) -> _Rows:
@@ -862,7 +894,7 @@ def _geojson_features(doc: Any) -> list[tuple[str, dict[str, Any]]]:
 
 def _add_geojson_feature(rows: _Rows, where: str, feature: Any) -> None:
     if not isinstance(feature, dict):
-        raise GpsError("malformed", f"{where} is not a JSON object", "Fix the GeoJSON.")
+        raise GpsError("malformed", f"{where} is not a JSON object", _GEOJSON_FIX)
     geometry = feature.get("geometry")
     props = feature.get("properties")
     props = props if isinstance(props, dict) else {}
@@ -909,7 +941,7 @@ def _add_geojson_line(
     parts = coords if geometry["type"] == "MultiLineString" else [coords]
     time_parts = times if geometry["type"] == "MultiLineString" else [times]
     if not isinstance(parts, list) or not isinstance(time_parts, list):
-        raise GpsError("malformed", f"{where}: coordinates must be arrays", "Fix the GeoJSON.")
+        raise GpsError("malformed", f"{where}: coordinates must be arrays", _GEOJSON_FIX)
     if len(parts) != len(time_parts):
         raise _length_mismatch(where, len(parts), len(time_parts))
     for pi, (part, part_times) in enumerate(zip(parts, time_parts, strict=True)):
@@ -919,7 +951,7 @@ def _add_geojson_line(
 
 def _add_geojson_part(rows: _Rows, where: str, coords: Any, times: Any) -> None:
     if not isinstance(coords, list) or not isinstance(times, list):
-        raise GpsError("malformed", f"{where}: coordinates and times must be arrays", "Fix it.")
+        raise GpsError("malformed", f"{where}: coordinates and times must be arrays", _GEOJSON_FIX)
     if len(coords) != len(times):
         raise _length_mismatch(where, len(coords), len(times))
     for ci, (position, stamp) in enumerate(zip(coords, times, strict=True)):
@@ -956,7 +988,7 @@ def _json_number(props: dict[str, Any], keys: Sequence[str], where: str) -> floa
     if value is None:
         return _NAN
     if not _is_number(value):
-        raise GpsError("malformed", f"{where}: {value!r} is not a number", "Fix the property.")
+        raise GpsError("malformed", f"{where}: {value!r} is not a number", _GEOJSON_FIX)
     return float(value)
 
 
@@ -990,7 +1022,11 @@ def _parse_time_text(raw: str, where: str, *, numeric_ok: bool) -> float:
             pass
         else:
             if not math.isfinite(value):
-                raise GpsError("malformed", f"{where}: time {raw!r} is not finite", "Fix it.")
+                raise GpsError(
+                    "malformed",
+                    f"{where}: time {raw!r} is not finite",
+                    "Write times as Unix seconds or ISO 8601 with zone.",
+                )
             return value
     try:
         stamp = datetime.fromisoformat(text)

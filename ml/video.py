@@ -443,6 +443,8 @@ def _mp4_layout_problem(handle: BinaryIO, file_size: int) -> str | None:
         handle.seek(offset)
         header = handle.read(16)
         box = _mp4_box_size(header, file_size - offset)
+        if box is None and not any(header):
+            break  # a few bytes of zero padding, which some writers leave, is not a cut
         if box is None:
             return f"the file ends inside an MP4 box header at byte {offset}"
         box_type, box_size = box
@@ -554,8 +556,22 @@ def _check_duration(duration_s: float, limits: VideoLimits) -> None:
         raise _error(
             "too_long",
             f"duration {duration_s:.1f} s exceeds the {limits.max_duration_s:g} s limit",
-            f"Split the drive into parts of at most {limits.max_duration_s / 60:g} min each.",
+            f"Split the drive into parts of at most {_human_duration(limits.max_duration_s)} each.",
         )
+
+
+def _human_duration(duration_s: float) -> str:
+    if duration_s >= 3600:
+        return f"{duration_s / 3600:.3g} h"
+    if duration_s >= 60:
+        return f"{duration_s / 60:.3g} min"
+    return f"{duration_s:.3g} s"
+
+
+def _time_base(stream: VideoStream) -> Fraction:
+    if not stream.time_base:
+        raise _error("undecodable", "the video track declares no time base")
+    return stream.time_base
 
 
 def _read_timing(container: InputContainer, stream: VideoStream, limits: VideoLimits) -> _Timing:
@@ -563,9 +579,10 @@ def _read_timing(container: InputContainer, stream: VideoStream, limits: VideoLi
     if not rate or rate <= 0:
         raise _error("undecodable", "the video track declares no frame rate")
     fps = float(rate)
-    start_s = float(stream.start_time * stream.time_base) if stream.start_time else 0.0
-    if stream.duration and stream.time_base:
-        duration_s = float(stream.duration * stream.time_base)
+    time_base = _time_base(stream)
+    start_s = float(stream.start_time * time_base) if stream.start_time else 0.0
+    if stream.duration:
+        duration_s = float(stream.duration * time_base)
     elif container.duration:
         duration_s = container.duration / 1_000_000  # AV_TIME_BASE
     else:
@@ -577,8 +594,9 @@ def _read_timing(container: InputContainer, stream: VideoStream, limits: VideoLi
 
 @dataclass
 class _DemuxTally:
-    """What passed through a demux iterator: packet count, corrupt ones, latest end pts."""
+    """What passed through a demux iterator: packet count, corrupt ones, time span."""
 
+    time_base: Fraction
     packets: int = 0
     corrupt: int = 0
     first_pts: int | None = None
@@ -599,26 +617,36 @@ class _DemuxTally:
         self.first_pts = packet.pts if self.first_pts is None else min(self.first_pts, packet.pts)
         self.end_pts = end_pts if self.end_pts is None else max(self.end_pts, end_pts)
 
+    @property
+    def end_s(self) -> float | None:
+        return None if self.end_pts is None else float(self.end_pts * self.time_base)
+
+    @property
+    def span_s(self) -> float | None:
+        if self.first_pts is None or self.end_pts is None:
+            return None
+        return float((self.end_pts - self.first_pts) * self.time_base)
+
 
 def _scan_timing(
     container: InputContainer, stream: VideoStream, fps: float, limits: VideoLimits
 ) -> _Timing:
     # Only files without a declared duration get here (live-written WebM). Demuxing without
     # decoding is I/O bound; the too_long cut-off and the parent's timeout bound it.
-    tally = _DemuxTally()
+    tally = _DemuxTally(_time_base(stream))
     for _ in tally.watch(container.demux(stream)):
-        if tally.first_pts is not None and tally.end_pts is not None:
-            _check_duration(float((tally.end_pts - tally.first_pts) * stream.time_base), limits)
+        _check_duration(tally.span_s or 0.0, limits)
     if tally.corrupt:
         raise _error("truncated", f"{tally.corrupt} video packets are cut short")
-    if tally.first_pts is None or tally.end_pts is None:
+    if tally.span_s is None:
         raise _error("undecodable", "the video track holds no timed packets")
-    duration_s = float((tally.end_pts - tally.first_pts) * stream.time_base)
     container.seek(0)
-    return _Timing(fps, duration_s, tally.packets, True, None)
+    return _Timing(fps, tally.span_s, tally.packets, True, None)
 
 
-def _first_frame(stream: VideoStream, packets: Iterator[Packet[VideoStream]]) -> tuple[VideoFrame | None, str]:
+def _first_frame(
+    stream: VideoStream, packets: Iterator[Packet[VideoStream]]
+) -> tuple[VideoFrame | None, str]:
     """Decode until one frame comes out; (frame, '') or (None, why not)."""
     import av
 
@@ -629,6 +657,7 @@ def _first_frame(stream: VideoStream, packets: Iterator[Packet[VideoStream]]) ->
         try:
             frames = stream.decode(packet)
         except av.error.FFmpegError as exc:
+            # Keep going: one damaged leading packet should not condemn the whole file.
             why = f"decoder error: {exc}"
             continue
         if frames:
@@ -654,10 +683,10 @@ def _check_tail(
     """
     import av
 
-    last_frame_s = max(0.0, declared_end_s - 1.0 / fps)
-    tally = _DemuxTally()
+    tally = _DemuxTally(_time_base(stream))
+    last_frame_pts = int(max(0.0, declared_end_s - 1.0 / fps) / tally.time_base)
     try:
-        container.seek(int(last_frame_s / stream.time_base), stream=stream, backward=True)
+        container.seek(last_frame_pts, stream=stream, backward=True)
         stream.codec_context.flush_buffers()
         packets = tally.watch(container.demux(stream))
         frame, why = _first_frame(stream, packets)
@@ -667,15 +696,15 @@ def _check_tail(
         raise _error("truncated", f"reading near the declared end failed: {exc}") from None
     if frame is None:
         raise _error("truncated", f"no frame decodes near the declared end: {why}")
-    _judge_tail(tally, stream, declared_end_s, fps)
+    _judge_tail(tally, declared_end_s, fps)
 
 
-def _judge_tail(tally: _DemuxTally, stream: VideoStream, declared_end_s: float, fps: float) -> None:
+def _judge_tail(tally: _DemuxTally, declared_end_s: float, fps: float) -> None:
     if tally.corrupt:
         raise _error("truncated", f"{tally.corrupt} video packets near the end are cut short")
-    if tally.end_pts is None:
+    data_end_s = tally.end_s
+    if data_end_s is None:
         raise _error("truncated", "no video packets near the declared end")
-    data_end_s = float(tally.end_pts * stream.time_base)
     if data_end_s < declared_end_s - max(_TAIL_TOLERANCE_S, 2.0 / fps):
         raise _error(
             "truncated",
@@ -737,22 +766,19 @@ def write_test_video(
     out = Path(path)
     muxer = _test_muxer(out)
     encoder = _test_encoder(codec)
-    if width_px % 2 or height_px % 2 or width_px <= 0 or height_px <= 0:
-        raise ValueError(
-            f"width_px and height_px must be positive and even (yuv420p), got "
-            f"{width_px}x{height_px}"
-        )
+    _check_test_frame_size(width_px, height_px)
     rate = Fraction(fps).limit_denominator(1001)
     frame_count = max(1, round(duration_s * rate))
     options = {"movflags": "+faststart"} if faststart and muxer != "matroska" else {}
     with av.open(str(out), mode="w", format=muxer, options=options) as container:
         if creation_time is not None:
             container.metadata["creation_time"] = _format_utc(creation_time) or ""
-        stream = container.add_stream(encoder, rate=rate)
+        stream = container.add_stream(encoder, rate=rate, options=_test_encoder_options(codec))
+        if not isinstance(stream, av.VideoStream):
+            raise TypeError(f"{encoder} did not create a video stream")
         stream.width, stream.height, stream.pix_fmt = width_px, height_px, "yuv420p"
         # One keyframe per second, like phones, so the probe's tail seek lands mid-file.
         stream.codec_context.gop_size = max(1, round(rate))
-        stream.options = _test_encoder_options(codec)
         for index in range(frame_count):
             pixels = _test_pattern(width_px, height_px, index, seed)
             frame = av.VideoFrame.from_ndarray(pixels, format="rgb24")
@@ -760,6 +786,11 @@ def write_test_video(
             container.mux(stream.encode(frame))
         container.mux(stream.encode(None))
     return out
+
+
+def _check_test_frame_size(width_px: int, height_px: int) -> None:
+    if width_px <= 0 or height_px <= 0 or width_px % 2 or height_px % 2:
+        raise ValueError(f"frame size must be positive and even (yuv420p): {width_px}x{height_px}")
 
 
 def _test_muxer(out: Path) -> str:
@@ -793,16 +824,17 @@ def _test_pattern(width_px: int, height_px: int, index: int, seed: int) -> npt.N
     import numpy as np
 
     rng = np.random.default_rng(seed)
-    tint = rng.integers(0, 256, size=3)
+    tint = rng.integers(0, 256, size=3).astype(np.uint8)
     velocity = rng.integers(2, 7, size=2)
+    # uint8 arithmetic wraps mod 256, which is the scrolling we want, at an eighth of the
+    # memory of int64 (a 4096x2304 frame stays ~28 MB).
+    cols = (np.arange(width_px) * 255 // width_px).astype(np.uint8)[None, :, None]
+    rows = (np.arange(height_px) * 255 // height_px).astype(np.uint8)[:, None, None]
+    frame = cols + rows + tint + np.uint8(index % 256)
     side_px = max(2, min(width_px, height_px) // 6)
-    cols = np.arange(width_px, dtype=np.int64)[None, :, None]
-    rows = np.arange(height_px, dtype=np.int64)[:, None, None]
-    pixels = (cols * 255 // width_px + rows * 255 // height_px + tint + index) % 256
     x_px = _bounce(int(velocity[0]) * index, width_px - side_px)
     y_px = _bounce(int(velocity[1]) * index, height_px - side_px)
-    frame = pixels.astype(np.uint8)
-    frame[y_px : y_px + side_px, x_px : x_px + side_px] = 255 - tint.astype(np.uint8)
+    frame[y_px : y_px + side_px, x_px : x_px + side_px] = 255 - tint
     return frame
 
 

@@ -111,6 +111,14 @@ def _validate_creation(
             fix="Send kind `video` for the camera file and `gps` for the GPS log.",
             field="Upload-Metadata.kind",
         )
+    if kind == FileKind.gps.value and length > settings.gps_max_size_bytes:
+        raise Problem(
+            413,
+            "gps_file_too_large",
+            f"A {length}-byte GPS log exceeds the {settings.gps_max_size_bytes}-byte limit.",
+            fix="Check that this is the GPS log and not the video (kind=video).",
+            field="Upload-Length",
+        )
     filename = _metadata_field(meta, "filename", "name")[:255]
     sha256 = check_sha256_hex(_metadata_field(meta, "sha256"), "Upload-Metadata.sha256")
     return drive_id, kind, filename, sha256
