@@ -1,6 +1,6 @@
 """GoPro GPMF telemetry: the GPS fixes embedded in a GoPro MP4's 'gpmd' data track.
 
-Why PyAV + our own KLV decoder rather than telemetry-parser (which is a dependency too):
+Why PyAV + our own KLV decoder rather than the telemetry-parser package:
 - PyAV demuxes only the packets of the data tracks, one at a time, so a multi-GB video is
   never read into memory; the GPS part of a packet is a few hundred bytes.
 - telemetry-parser 0.3.0 decodes every sensor of every packet (gyro, accel, ... at 200 Hz)
@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import os
 import struct
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
 import av
@@ -105,7 +105,12 @@ def iter_klv(buf: bytes) -> Iterator[_Klv]:
 
 def _numbers(klv: _Klv) -> np.ndarray:
     """Numeric payload as float64, shape (repeat, values per sample)."""
-    dtype = np.dtype(_DTYPES[klv.type_char])
+    code = _DTYPES.get(klv.type_char)
+    if code is None:
+        raise GpmfFormatError(f"{klv.key!r} has non-numeric type {klv.type_char!r}")
+    dtype = np.dtype(code)
+    if klv.repeat == 0 or klv.size % dtype.itemsize:
+        raise GpmfFormatError(f"{klv.key!r}: {klv.repeat} samples of {klv.size} bytes")
     flat = np.frombuffer(klv.payload, dtype=dtype).astype(np.float64)
     return flat.reshape(klv.repeat, -1)
 
@@ -160,6 +165,7 @@ def _gps9_rows(entries: dict[bytes, _Klv]) -> np.ndarray | None:
     values = _scaled(raw, _numbers(scal) if scal else None)
     if values.shape[1] < _GPS9_COLS:
         return None
+    # Columns: lat, lon, alt, speed2d, speed3d, days since 2000, seconds of day, DOP, fix.
     values = values[values[:, 8] != _NO_FIX]
     t_s = _GPS9_EPOCH_S + values[:, 5] * 86400.0 + values[:, 6]
     return np.column_stack([t_s, values[:, 0:4], values[:, 7]])
@@ -194,9 +200,10 @@ def _streams_of(packet: bytes) -> Iterator[dict[bytes, _Klv]]:
 def _spread_gps5(packets: list[_Gps5Packet]) -> np.ndarray:
     """Rows [t_s, lat, lon, alt, speed2d, dop] with GPSU spread over each packet's samples.
 
-    GPSU stamps the packet's first sample. The samples are spaced by the gap to the next
-    GPSU when that gap is plausible (so consecutive packets never overlap: the MP4 packet
-    duration is 1.001 s while GPSU steps by 0.88-1.1 s), else by the packet duration.
+    GPSU is taken as the time of the packet's first sample. The samples are spaced by the
+    gap to the next GPSU when that gap is plausible (so consecutive packets never overlap:
+    the MP4 packet duration is 1.001 s while GPSU steps by 0.88-1.1 s), else by the packet
+    duration.
     """
     rows: list[np.ndarray] = []
     for i, pkt in enumerate(packets):
@@ -216,23 +223,54 @@ def _strictly_increasing(rows: np.ndarray) -> np.ndarray:
     """Drop samples whose time does not advance (camera clock glitches, repeated GPSU)."""
     if rows.shape[0] == 0:
         return rows
-    keep = np.ones(rows.shape[0], dtype=bool)
-    latest = rows[0, 0]
-    for i in range(1, rows.shape[0]):
-        if rows[i, 0] > latest:
-            latest = rows[i, 0]
-        else:
-            keep[i] = False
-    return rows[keep]
+    t_s = rows[:, 0]
+    keep = np.ones(t_s.shape[0], dtype=bool)
+    keep[1:] = t_s[1:] > np.maximum.accumulate(t_s)[:-1]
+    kept: np.ndarray = rows[keep]
+    return kept
 
 
-def _demux_gps(path: str | os.PathLike[str]) -> tuple[list[_Gps5Packet], list[np.ndarray]]:
-    gps5: list[_Gps5Packet] = []
-    gps9: list[np.ndarray] = []
+@dataclass
+class _Collected:
+    gps5: list[_Gps5Packet] = field(default_factory=list)
+    gps9: list[np.ndarray] = field(default_factory=list)
+    corrupt_packets: int = 0
+    first_error: str = ""
+
+
+def _collect_packet(payload: bytes, duration_s: float, out: _Collected) -> None:
+    """Add one gpmd packet's GPS; a corrupt packet is counted and skipped, not fatal."""
+    try:
+        gps5: list[_Gps5Packet] = []
+        gps9: list[np.ndarray] = []
+        for entries in _streams_of(payload):
+            if b"GPS9" in entries:
+                rows = _gps9_rows(entries)
+                if rows is not None:
+                    gps9.append(rows)
+            elif b"GPS5" in entries:
+                pkt = _gps5_packet(entries, duration_s)
+                if pkt is not None:
+                    gps5.append(pkt)
+    except (GpmfFormatError, ValueError) as exc:
+        out.corrupt_packets += 1
+        out.first_error = out.first_error or str(exc)
+        return
+    out.gps5.extend(gps5)
+    out.gps9.extend(gps9)
+
+
+def iter_gpmd_packets(path: str | os.PathLike[str]) -> Iterator[tuple[bytes, float]]:
+    """(GPMF payload, packet duration s) for each telemetry packet of an MP4, in order."""
     with av.open(os.fspath(path)) as container:
         data_streams = [s for s in container.streams if s.type == "data"]
         if not data_streams:
-            return gps5, gps9
+            return
+        # The MP4 demuxer then seeks from one telemetry sample to the next instead of
+        # reading every video/audio sample (4.2 MB -> 0.56 MB read on the HERO7 sample).
+        for stream in container.streams:
+            if stream.type != "data":
+                stream.discard = av.stream.Discard.all
         for packet in container.demux(data_streams):
             payload = bytes(packet)
             # Content, not handler name, identifies gpmd: every GPMF packet starts with DEVC.
@@ -240,28 +278,23 @@ def _demux_gps(path: str | os.PathLike[str]) -> tuple[list[_Gps5Packet], list[np
                 continue
             tb = float(packet.time_base) if packet.time_base is not None else 0.0
             # GoPro writes one payload per ~1.001 s; assume that when the container is silent.
-            duration_s = (packet.duration or 0) * tb or 1.001
-            for entries in _streams_of(payload):
-                if b"GPS9" in entries:
-                    rows = _gps9_rows(entries)
-                    if rows is not None:
-                        gps9.append(rows)
-                elif b"GPS5" in entries:
-                    pkt = _gps5_packet(entries, duration_s)
-                    if pkt is not None:
-                        gps5.append(pkt)
-    return gps5, gps9
+            yield payload, (packet.duration or 0) * tb or 1.001
 
 
-def read_gpmf_gps(path: str | os.PathLike[str]) -> GpmfFixes | None:
-    """GPS fixes from a GoPro MP4, or None when it has no GPMF GPS with a fix and a UTC time.
+def fixes_from_packets(packets: Iterable[tuple[bytes, float]]) -> GpmfFixes | None:
+    """Decode (GPMF payload, duration s) pairs in recording order; None when no GPS fix.
 
-    Raises av.error.FFmpegError when the file is not a readable container and
-    GpmfFormatError when the GPMF payload is corrupt.
+    Raises GpmfFormatError when packets are corrupt and none yields GPS.
     """
-    gps5, gps9 = _demux_gps(path)
+    found = _Collected()
+    for payload, duration_s in packets:
+        _collect_packet(payload, duration_s, found)
+    if found.corrupt_packets and not (found.gps5 or found.gps9):
+        raise GpmfFormatError(
+            f"{found.corrupt_packets} telemetry packet(s) corrupt, first: {found.first_error}"
+        )
     # HERO11+ write both; GPS9 has per-sample UTC, so it wins.
-    rows = np.concatenate(gps9) if gps9 else _spread_gps5(gps5)
+    rows = np.concatenate(found.gps9) if found.gps9 else _spread_gps5(found.gps5)
     rows = _strictly_increasing(rows)
     if rows.shape[0] == 0:
         return None
@@ -273,3 +306,12 @@ def read_gpmf_gps(path: str | os.PathLike[str]) -> GpmfFixes | None:
         speed_mps=rows[:, 4].copy(),
         dop=rows[:, 5].copy(),
     )
+
+
+def read_gpmf_gps(path: str | os.PathLike[str]) -> GpmfFixes | None:
+    """GPS fixes from a GoPro MP4, or None when it has no GPMF GPS with a fix and a UTC time.
+
+    Raises av.error.FFmpegError when the file is not a readable container and
+    GpmfFormatError when telemetry packets are corrupt and none yields GPS.
+    """
+    return fixes_from_packets(iter_gpmd_packets(path))

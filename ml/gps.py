@@ -943,7 +943,7 @@ def _add_geojson_line(
     if not isinstance(parts, list) or not isinstance(time_parts, list):
         raise GpsError("malformed", f"{where}: coordinates must be arrays", _GEOJSON_FIX)
     if len(parts) != len(time_parts):
-        raise _length_mismatch(where, len(parts), len(time_parts))
+        raise _length_mismatch(where, f"{len(parts)} lines but {len(time_parts)} time lists")
     for pi, (part, part_times) in enumerate(zip(parts, time_parts, strict=True)):
         part_where = where if len(parts) == 1 else f"{where} line {pi}"
         _add_geojson_part(rows, part_where, part, part_times)
@@ -953,17 +953,17 @@ def _add_geojson_part(rows: _Rows, where: str, coords: Any, times: Any) -> None:
     if not isinstance(coords, list) or not isinstance(times, list):
         raise GpsError("malformed", f"{where}: coordinates and times must be arrays", _GEOJSON_FIX)
     if len(coords) != len(times):
-        raise _length_mismatch(where, len(coords), len(times))
+        raise _length_mismatch(where, f"{len(coords)} coordinates but {len(times)} times")
     for ci, (position, stamp) in enumerate(zip(coords, times, strict=True)):
         point_where = f"{where} coordinate {ci}"
         lon_deg, lat_deg, alt_m = _geojson_position(position, point_where)
         rows.add(point_where, _json_time(stamp, point_where), lat_deg, lon_deg, alt_m=alt_m)
 
 
-def _length_mismatch(where: str, n_coords: int, n_times: int) -> GpsError:
+def _length_mismatch(where: str, counts: str) -> GpsError:
     return GpsError(
         "malformed",
-        f"{where}: {n_coords} coordinates but {n_times} times",
+        f"{where}: {counts}",
         "coordTimes must have exactly one time per coordinate.",
     )
 

@@ -119,20 +119,9 @@ def _comma_to_nmea(value: np.ndarray) -> str:
         lon_txt, ew = _nmea_coord(float(lon), 3, "E", "W")
         knots = speed_mps / KNOTS_TO_MPS
         ddmmyy = stamp.strftime("%d%m%y")
-        lines.append(
-            _nmea(
-                "GPGGA,"
-                + f"{hhmmss},{lat_txt},{ns},{lon_txt},{ew},1,09,0.9,"
-                + f"{alt_m:.1f},M,-30.0,M,,"
-            )
-        )
-        lines.append(
-            _nmea(
-                "GPRMC,"
-                + f"{hhmmss},A,{lat_txt},{ns},{lon_txt},{ew},{knots:.3f},"
-                + f"{bearing_deg:.2f},{ddmmyy},,,A"
-            )
-        )
+        pos = f"{lat_txt},{ns},{lon_txt},{ew}"
+        lines.append(_nmea(f"GPGGA,{hhmmss},{pos},1,09,0.9,{alt_m:.1f},M,-30.0,M,,"))
+        lines.append(_nmea(f"GPRMC,{hhmmss},A,{pos},{knots:.3f},{bearing_deg:.2f},{ddmmyy},,,A"))
     return "\r\n".join(lines) + "\r\n"
 
 
@@ -297,6 +286,50 @@ def test_gpx_route_points_with_times_are_used_without_track() -> None:
         '<rtept lat="1.2" lon="2.2"></rtept></rte></gpx>'
     )
     assert len(parse_gps(gpx.encode())) == 2
+
+
+def test_gpx_in_declared_latin1() -> None:
+    gpx = (
+        '<?xml version="1.0" encoding="ISO-8859-1"?>'
+        '<gpx version="1.1" xmlns="http://www.topografix.com/GPX/1/1"><trk>'
+        "<name>Fahrt nach M\u00fcnchen</name><trkseg>"
+        '<trkpt lat="48.1" lon="11.5"><time>2021-06-01T08:00:00Z</time></trkpt>'
+        '<trkpt lat="48.2" lon="11.6"><time>2021-06-01T08:00:01Z</time></trkpt>'
+        "</trkseg></trk></gpx>"
+    )
+    assert len(parse_gps(gpx.encode("latin-1"))) == 2
+
+
+def test_geojson_points_with_properties_and_multilinestring() -> None:
+    doc = {
+        "type": "FeatureCollection",
+        "features": [
+            {
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": [13.0, 45.0, 100.0]},
+                "properties": {"timestamp": 1600000000, "speed": 3.5, "course": 12.0},
+            },
+            {
+                "type": "Feature",
+                "geometry": {
+                    "type": "MultiLineString",
+                    "coordinates": [[[13.1, 45.1], [13.2, 45.2]], [[13.3, 45.3]]],
+                },
+                "properties": {
+                    "coordTimes": [
+                        ["2020-09-13T12:26:41Z", "2020-09-13T12:26:42Z"],
+                        ["2020-09-13T14:26:43+02:00"],
+                    ]
+                },
+            },
+        ],
+    }
+    track = parse_gps(json.dumps(doc).encode())
+    assert len(track) == 4
+    np.testing.assert_array_equal(track.t_s, 1600000000.0 + np.arange(4))
+    assert track.speed_mps[0] == 3.5
+    assert track.bearing_deg[0] == 12.0
+    assert track.alt_m[0] == 100.0
 
 
 # --------------------------------------------------------------------------- hostile
@@ -576,37 +609,59 @@ def _nest(key: bytes, children: bytes) -> bytes:
     return key + struct.pack(">BBH", 0, 4, len(children) // 4) + children
 
 
-def test_gpmf_gps9_per_sample_utc() -> None:
-    """HERO11+ GPS9 (no sample file ships): per-sample days-since-2000 + seconds."""
+def _gps9_packet(days: int, fixes: tuple[int, ...]) -> bytes:
     scal = struct.pack(">9l", 10_000_000, 10_000_000, 1000, 1000, 100, 1, 1000, 100, 1)
-    days = (datetime(2023, 4, 5, tzinfo=UTC) - datetime(2000, 1, 1, tzinfo=UTC)).days
     samples = b"".join(
-        struct.pack(
-            ">7l2H",
-            331268403 + i,
-            -1173274043,
-            12345,
-            1610,
-            163,
-            days,
-            43200_000 + 100 * i,
-            205,
-            fix,
-        )
-        for i, fix in enumerate((3, 3, 0))
-    )
+        struct.pack(">7l2H", 331268403 + i, -1173274043, 12345, 1610, 163, days,
+                    43_200_000 + 100 * i, 205, fix)
+        for i, fix in enumerate(fixes)
+    )  # fmt: skip
     strm = _klv(b"STNM", "c", 1, b"GPS9 test\0\0\0") + _klv(b"TYPE", "c", 1, b"lllllllSS")
     strm += _klv(b"SCAL", "l", 4, scal) + _klv(b"GPS9", "?", 32, samples)
-    packet = _nest(b"DEVC", _nest(b"STRM", strm))
-    streams = list(gpmf._streams_of(packet))
-    assert len(streams) == 1
-    rows = gpmf._gps9_rows(streams[0])
-    assert rows is not None
-    assert rows.shape == (2, 6)  # the no-fix sample is dropped
-    assert rows[0, 0] == _utc_s("2023-04-05T12:00:00Z")
-    assert rows[1, 0] == pytest.approx(_utc_s("2023-04-05T12:00:00.1Z"))
-    assert rows[0, 1] == pytest.approx(33.1268403)
-    assert rows[0, 5] == pytest.approx(2.05)
+    return _nest(b"DEVC", _nest(b"STRM", strm))
+
+
+def _gps5_packet(gpsu: bytes, n: int, gpsf: int = 3) -> bytes:
+    scal = struct.pack(">5l", 10_000_000, 10_000_000, 1000, 1000, 100)
+    samples = b"".join(struct.pack(">5l", 331268403 + i, -1173274043, -19468, 1610, 163)
+                       for i in range(n))  # fmt: skip
+    strm = _klv(b"GPSF", "L", 4, struct.pack(">L", gpsf)) + _klv(b"GPSU", "U", 16, gpsu)
+    strm += _klv(b"GPSP", "S", 2, struct.pack(">H", 205)) + _klv(b"SCAL", "l", 4, scal)
+    strm += _klv(b"GPS5", "l", 20, samples)
+    return _nest(b"DEVC", _nest(b"STRM", strm))
+
+
+def test_gpmf_gps9_per_sample_utc() -> None:
+    """HERO11+ GPS9 (no sample file ships): per-sample days-since-2000 + seconds of day."""
+    days = (datetime(2023, 4, 5, tzinfo=UTC) - datetime(2000, 1, 1, tzinfo=UTC)).days
+    fixes = gpmf.fixes_from_packets([(_gps9_packet(days, (3, 3, 0, 2)), 1.001)])
+    assert fixes is not None
+    assert fixes.t_s.shape == (3,)  # the no-fix sample is dropped
+    assert fixes.t_s[0] == _utc_s("2023-04-05T12:00:00Z")
+    assert fixes.t_s[1] == pytest.approx(_utc_s("2023-04-05T12:00:00.1Z"))
+    assert fixes.lat_deg[0] == pytest.approx(33.1268403)
+    assert fixes.dop[0] == pytest.approx(2.05)
+
+
+def test_gpmf_gps5_spread_no_fix_and_corrupt_packets() -> None:
+    packets = [
+        (_gps5_packet(b"230405115959.000", 4, gpsf=0), 1.001),  # no lock yet: skipped
+        (_gps5_packet(b"230405120000.000", 4), 1.001),
+        (b"DEVC\0\x04\x00\x10" + b"\0" * 8, 1.001),  # truncated: skipped, not fatal
+        (_gps5_packet(b"230405120000.900", 3), 1.001),
+    ]
+    fixes = gpmf.fixes_from_packets(packets)
+    assert fixes is not None
+    # The first packet's samples span the 0.9 s gap to the next GPSU, not the 1.001 s duration.
+    np.testing.assert_allclose(
+        fixes.t_s - _utc_s("2023-04-05T12:00:00Z"),
+        [0.0, 0.225, 0.45, 0.675, 0.9, 0.9 + 1.001 / 3, 0.9 + 2 * 1.001 / 3],
+        atol=1e-6,
+    )
+    assert fixes.alt_m[0] == pytest.approx(-19.468)
+    with pytest.raises(gpmf.GpmfFormatError):
+        gpmf.fixes_from_packets([packets[2]])
+    assert gpmf.fixes_from_packets([packets[0]]) is None
 
 
 def test_gpmf_truncated_klv_raises() -> None:
