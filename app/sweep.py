@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.db import session_scope
 from app.errors import Problem
 from app.models import Upload, UploadState, utcnow
-from app.tus import partial_paths, upload_lock
+from app.tus import RUNNING_SHA256, partial_paths, upload_lock
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +36,7 @@ def sweep_expired_uploads(factory: sessionmaker[Session], upload_root: Path) -> 
                 session.flush()
                 for path in partial_paths(upload_root, upload_id):
                     path.unlink(missing_ok=True)
+                RUNNING_SHA256.pop(upload_id, None)
                 swept += 1
         except Problem:
             continue  # locked by a live PATCH: not expired after all

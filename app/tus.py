@@ -42,6 +42,9 @@ TUS_EXPOSED_HEADERS = [
 ]
 # Bytes buffered before one write(): large enough for few syscalls, small enough to bound memory.
 WRITE_BUFFER_BYTES = 1 << 20
+# Whole-file SHA-256 carried across PATCHes in this process, so completion need not reread
+# the file; keyed by upload id with the offset it covers. A restart just rereads once.
+RUNNING_SHA256: dict[str, tuple[int, Any]] = {}
 _SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")
 
 
@@ -116,7 +119,7 @@ def parse_int_header(value: str | None, name: str, *, required: bool = True) -> 
             fix=f"Send {name} as a non-negative integer.",
             field=name,
         )
-    if not value.isdigit():
+    if not (value.isascii() and value.isdigit()):  # "²".isdigit() is True
         raise Problem(
             400,
             f"invalid_{name.lower().replace('-', '_')}",

@@ -23,6 +23,7 @@ from app.storage import Storage
 from app.tus import (
     CHECKSUM_ALGORITHMS,
     OFFSET_CONTENT_TYPE,
+    RUNNING_SHA256,
     TUS_EXTENSIONS,
     TUS_VERSION,
     Checksum,
@@ -42,9 +43,6 @@ router = APIRouter(prefix="/v1/uploads", tags=["uploads"])
 
 TusHeader = Annotated[str | None, Header(alias="Tus-Resumable")]
 
-# Whole-file SHA-256 carried across PATCHes in this process, so completion need not reread
-# the file; keyed by upload id with the offset it covers. A restart just rereads once.
-_running_sha256: dict[str, tuple[int, Any]] = {}
 
 GONE_STATES = {UploadState.terminated.value, UploadState.expired.value, UploadState.rejected.value}
 
@@ -332,7 +330,7 @@ async def _receive(
         remaining = upload.length_bytes - offset
         if settings.max_patch_bytes:
             remaining = min(remaining, settings.max_patch_bytes)
-        cached = _running_sha256.get(upload_id)
+        cached = RUNNING_SHA256.get(upload_id)
         file_hash = cached[1].copy() if cached and cached[0] == offset else None
         if file_hash is None and offset == 0:
             file_hash = hashlib.sha256()
@@ -364,7 +362,7 @@ async def _receive(
             )
         new_offset = offset + kept
         if file_hash is not None:
-            _running_sha256[upload_id] = (new_offset, file_hash)
+            RUNNING_SHA256[upload_id] = (new_offset, file_hash)
         await run_in_threadpool(_save_offset, factory, settings, upload_id, new_offset)
         if new_offset == upload.length_bytes and not result.disconnected:
             await run_in_threadpool(_complete, factory, settings, storage, upload_id, data_path)
@@ -421,7 +419,7 @@ def _complete(
     upload_id: str,
     data_path: Path,
 ) -> None:
-    cached = _running_sha256.pop(upload_id, None)
+    cached = RUNNING_SHA256.pop(upload_id, None)
     with session_scope(factory) as session:
         upload = session.get(Upload, upload_id)
         assert upload is not None
@@ -439,9 +437,15 @@ def _complete(
             upload.state = UploadState.rejected.value
             upload.error = {"code": problem.code, "detail": problem.detail, "fix": problem.fix}
             session.commit()
-            data_path.unlink(missing_ok=True)
+            _discard_partial(settings, upload_id)
             raise
-    data_path.unlink(missing_ok=True)
+    # Kept on any other error, so a retried final PATCH can complete it.
+    _discard_partial(settings, upload_id)
+
+
+def _discard_partial(settings: Settings, upload_id: str) -> None:
+    for path in partial_paths(settings.resolved_upload_dir, upload_id):
+        path.unlink(missing_ok=True)
 
 
 @router.delete("/{upload_id}", status_code=204, summary="Terminate an upload (tus termination)")
@@ -466,6 +470,6 @@ def terminate_upload(
     with upload_lock(root, upload_id):
         upload.state = UploadState.terminated.value
         session.flush()
-        partial_paths(root, upload_id)[0].unlink(missing_ok=True)
-    _running_sha256.pop(upload_id, None)
+        _discard_partial(settings, upload_id)
+    RUNNING_SHA256.pop(upload_id, None)
     return Response(status_code=204)
