@@ -47,15 +47,14 @@ VIDEO_ERROR_CODES: Final = (
     "probe_failed",
 )
 
-# 4 KiB holds the ftyp box and the whole EBML header of every real file we have seen.
+# Enough for the ftyp box, or the EBML header plus the Segment size field (tens of bytes each).
 _HEAD_BYTES: Final = 4096
 _EBML_MAGIC: Final = b"\x1a\x45\xdf\xa3"
 _EBML_DOCTYPE_ID: Final = b"\x42\x82"
 _MKV_SEGMENT_ID: Final = b"\x18\x53\x80\x67"
-# HEIF/AVIF photos are ISO BMFF too; they must not be mistaken for videos.
-_STILL_IMAGE_BRANDS: Final = frozenset(
-    {b"heic", b"heix", b"heim", b"heis", b"hevc", b"hevx", b"mif1", b"msf1", b"avif", b"avis"}
-)
+# HEIF/AVIF photos are ISO BMFF too; they must not be mistaken for videos. (Image-sequence
+# brands such as 'msf1' are left alone: FFmpeg reads them as video, and that is harmless.)
+_STILL_IMAGE_BRANDS: Final = frozenset({b"heic", b"heix", b"heim", b"heis", b"mif1", b"avif"})
 _DEMUXER_BY_KIND: Final = {"mp4": "mp4", "matroska": "matroska"}
 _FORMAT_WHITELIST: Final = "mov,mp4,m4a,3gp,3g2,mj2,matroska,webm"
 _URL_LIKE: Final = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*:")
@@ -101,6 +100,12 @@ class VideoError(ValueError):
 
 def _error(code: str, detail: str, fix: str | None = None) -> VideoError:
     return VideoError(code, detail, fix if fix is not None else _FIX[code])
+
+
+def _reason(exc: BaseException) -> str:
+    # FFmpeg errors stringify with the server-side file path; the client only needs the cause.
+    strerror = getattr(exc, "strerror", None)
+    return strerror if isinstance(strerror, str) and strerror else type(exc).__name__
 
 
 @dataclass(frozen=True)
@@ -322,15 +327,24 @@ def _parse_child_reply(completed: subprocess.CompletedProcess[bytes]) -> VideoIn
     try:
         reply = json.loads(lines[-1])
     except (IndexError, ValueError):
-        raise _error("probe_failed", _child_crash_detail(completed)) from None
+        reply = None
+    if not isinstance(reply, dict):
+        raise _error("probe_failed", _child_crash_detail(completed))
     if reply.get("ok") is True:
         return VideoInfo.from_json(reply["info"])
     raise VideoError(str(reply["code"]), str(reply["detail"]), str(reply["fix"]))
 
 
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return str(number)
+
+
 def _child_crash_detail(completed: subprocess.CompletedProcess[bytes]) -> str:
     code = completed.returncode
-    how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with {code}"
+    how = f"was killed by signal {_signal_name(-code)}" if code < 0 else f"exited with {code}"
     stderr = completed.stderr.decode("utf-8", "replace").strip()[-_STDERR_TAIL_CHARS:]
     return f"the probe process {how} without a result" + (f": {stderr}" if stderr else "")
 
@@ -355,7 +369,7 @@ def _child_main(argv: list[str]) -> int:
         detail = "inspecting the file needed more memory than the probe is allowed"
         reply = {"ok": False, **_error("probe_failed", detail).to_json()}
     except Exception as exc:  # the parent must get a JSON line whatever FFmpeg raises
-        detail = f"{type(exc).__name__}: {exc}"
+        detail = f"{type(exc).__name__}: {exc}".replace(args.path, Path(args.path).name)
         reply = {"ok": False, **_error("probe_failed", detail).to_json()}
     print(json.dumps(reply), flush=True)
     return 0
@@ -369,7 +383,7 @@ def _limit_own_resources(max_memory_mb: int) -> None:
             limit_bytes = min(limit_bytes, hard)
         # soft == hard, so nothing later in this process can raise it again.
         resource.setrlimit(resource.RLIMIT_AS, (limit_bytes, limit_bytes))
-        # A decoder crash on a hostile file must not leave a core dump of server-sized files.
+        # A decoder crash on a hostile file must not dump up to max_memory_mb of core to disk.
         resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
     except (ValueError, OSError) as exc:
         raise _error(
@@ -383,9 +397,7 @@ class _Timing:
     duration_s: float
     frame_count: int
     frame_count_exact: bool
-    # Declared end of the video track in seconds; None when the timing came from a full scan,
-    # which already read every packet and needs no tail check.
-    declared_end_s: float | None
+    end_s: float  # start time + duration: where the last frame ends on the stream clock
 
 
 def _probe_here(path: Path, limits: VideoLimits) -> VideoInfo:
@@ -401,11 +413,7 @@ def _probe_here(path: Path, limits: VideoLimits) -> VideoInfo:
         _check_frame_size(width_px, height_px, limits)
         # One thread: we decode two frames, and every extra thread costs address space.
         stream.codec_context.thread_count = 1
-        timing = _read_timing(container, stream, limits)
-        _check_duration(timing.duration_s, limits)
-        _check_first_frame(container, stream, limits)
-        if timing.declared_end_s is not None:
-            _check_tail(container, stream, timing.declared_end_s, timing.fps)
+        timing = _check_content(container, stream, limits)
         return VideoInfo(
             container=_container_name(kind, head),
             codec=codec,
@@ -511,7 +519,9 @@ def _open_container(path: Path, kind: str) -> InputContainer:
             str(path), mode="r", format=_DEMUXER_BY_KIND[kind], container_options=options
         )
     except av.error.FFmpegError as exc:
-        raise _error("not_a_video", f"the {kind} container cannot be read: {exc}") from None
+        raise _error(
+            "not_a_video", f"the {kind} container cannot be read: {_reason(exc)}"
+        ) from None
 
 
 def _pick_video_stream(container: InputContainer) -> VideoStream:
@@ -555,7 +565,7 @@ def _check_duration(duration_s: float, limits: VideoLimits) -> None:
     if duration_s > limits.max_duration_s:
         raise _error(
             "too_long",
-            f"duration {duration_s:.1f} s exceeds the {limits.max_duration_s:g} s limit",
+            f"duration {duration_s:.2f} s exceeds the {limits.max_duration_s:g} s limit",
             f"Split the drive into parts of at most {_human_duration(limits.max_duration_s)} each.",
         )
 
@@ -568,17 +578,32 @@ def _human_duration(duration_s: float) -> str:
     return f"{duration_s:.3g} s"
 
 
+def _check_content(container: InputContainer, stream: VideoStream, limits: VideoLimits) -> _Timing:
+    """Duration cap, first-frame decode and truncation checks; returns the track's timing."""
+    fps = _frame_rate(stream)
+    timing = _declared_timing(container, stream, fps)
+    if timing is None:
+        return _scan_timing(container, stream, fps, limits)
+    _check_duration(timing.duration_s, limits)
+    _check_first_frame(stream, container.demux(stream), limits)
+    _check_tail(container, stream, timing.end_s, fps)
+    return timing
+
+
+def _frame_rate(stream: VideoStream) -> float:
+    rate = stream.average_rate or stream.guessed_rate
+    if not rate or rate <= 0:
+        raise _error("undecodable", "the video track declares no frame rate")
+    return float(rate)
+
+
 def _time_base(stream: VideoStream) -> Fraction:
     if not stream.time_base:
         raise _error("undecodable", "the video track declares no time base")
     return stream.time_base
 
 
-def _read_timing(container: InputContainer, stream: VideoStream, limits: VideoLimits) -> _Timing:
-    rate = stream.average_rate or stream.guessed_rate
-    if not rate or rate <= 0:
-        raise _error("undecodable", "the video track declares no frame rate")
-    fps = float(rate)
+def _declared_timing(container: InputContainer, stream: VideoStream, fps: float) -> _Timing | None:
     time_base = _time_base(stream)
     start_s = float(stream.start_time * time_base) if stream.start_time else 0.0
     if stream.duration:
@@ -586,10 +611,11 @@ def _read_timing(container: InputContainer, stream: VideoStream, limits: VideoLi
     elif container.duration:
         duration_s = container.duration / 1_000_000  # AV_TIME_BASE
     else:
-        return _scan_timing(container, stream, fps, limits)
+        return None
+    end_s = start_s + duration_s
     if stream.frames > 0:
-        return _Timing(fps, duration_s, stream.frames, True, start_s + duration_s)
-    return _Timing(fps, duration_s, round(duration_s * fps), False, start_s + duration_s)
+        return _Timing(fps, duration_s, stream.frames, True, end_s)
+    return _Timing(fps, duration_s, round(duration_s * fps), False, end_s)
 
 
 @dataclass
@@ -597,6 +623,7 @@ class _DemuxTally:
     """What passed through a demux iterator: packet count, corrupt ones, time span."""
 
     time_base: Fraction
+    fps: float
     packets: int = 0
     corrupt: int = 0
     first_pts: int | None = None
@@ -613,7 +640,9 @@ class _DemuxTally:
         self.corrupt += packet.is_corrupt
         if packet.pts is None:
             return
-        end_pts = packet.pts + (packet.duration or 0)
+        # Matroska may omit block durations; one nominal frame is the best stand-in.
+        duration_pts = packet.duration or max(1, round(1 / (self.fps * self.time_base)))
+        end_pts = packet.pts + duration_pts
         self.first_pts = packet.pts if self.first_pts is None else min(self.first_pts, packet.pts)
         self.end_pts = end_pts if self.end_pts is None else max(self.end_pts, end_pts)
 
@@ -631,17 +660,27 @@ class _DemuxTally:
 def _scan_timing(
     container: InputContainer, stream: VideoStream, fps: float, limits: VideoLimits
 ) -> _Timing:
-    # Only files without a declared duration get here (live-written WebM). Demuxing without
-    # decoding is I/O bound; the too_long cut-off and the parent's timeout bound it.
-    tally = _DemuxTally(_time_base(stream))
-    for _ in tally.watch(container.demux(stream)):
-        _check_duration(tally.span_s or 0.0, limits)
+    """Measure a track that declares no duration (live-written WebM/MKV) in one demux pass.
+
+    The pass also decodes the first frame. Demuxing without decoding is I/O bound; the
+    too_long cut-off and the parent's timeout bound it. Such files carry no declared length,
+    so a cut one is indistinguishable from a shorter recording.
+    """
+    import av
+
+    tally = _DemuxTally(_time_base(stream), fps)
+    packets = tally.watch(container.demux(stream))
+    _check_first_frame(stream, packets, limits)
+    try:
+        for _ in packets:
+            _check_duration(tally.span_s or 0.0, limits)
+    except av.error.FFmpegError as exc:
+        raise _error("undecodable", f"reading the video track failed: {_reason(exc)}") from None
     if tally.corrupt:
         raise _error("truncated", f"{tally.corrupt} video packets are cut short")
-    if tally.span_s is None:
+    if tally.span_s is None or tally.end_s is None:
         raise _error("undecodable", "the video track holds no timed packets")
-    container.seek(0)
-    return _Timing(fps, tally.span_s, tally.packets, True, None)
+    return _Timing(fps, tally.span_s, tally.packets, True, tally.end_s)
 
 
 def _first_frame(
@@ -658,15 +697,24 @@ def _first_frame(
             frames = stream.decode(packet)
         except av.error.FFmpegError as exc:
             # Keep going: one damaged leading packet should not condemn the whole file.
-            why = f"decoder error: {exc}"
+            why = f"decoder error: {_reason(exc)}"
             continue
         if frames:
             return frames[0], ""
     return None, why
 
 
-def _check_first_frame(container: InputContainer, stream: VideoStream, limits: VideoLimits) -> None:
-    frame, why = _first_frame(stream, container.demux(stream))
+def _check_first_frame(
+    stream: VideoStream, packets: Iterator[Packet[VideoStream]], limits: VideoLimits
+) -> None:
+    import av
+
+    try:
+        frame, why = _first_frame(stream, packets)
+    except av.error.FFmpegError as exc:  # raised by the demuxer, not the decoder
+        raise _error(
+            "undecodable", f"reading the first video packets failed: {_reason(exc)}"
+        ) from None
     if frame is None:
         raise _error("undecodable", f"the first video frame cannot be decoded: {why}")
     # The bitstream may claim a larger picture than the container header did.
@@ -683,7 +731,7 @@ def _check_tail(
     """
     import av
 
-    tally = _DemuxTally(_time_base(stream))
+    tally = _DemuxTally(_time_base(stream), fps)
     last_frame_pts = int(max(0.0, declared_end_s - 1.0 / fps) / tally.time_base)
     try:
         container.seek(last_frame_pts, stream=stream, backward=True)
@@ -693,7 +741,7 @@ def _check_tail(
         for _ in packets:
             pass
     except av.error.FFmpegError as exc:
-        raise _error("truncated", f"reading near the declared end failed: {exc}") from None
+        raise _error("truncated", f"reading near the declared end failed: {_reason(exc)}") from None
     if frame is None:
         raise _error("truncated", f"no frame decodes near the declared end: {why}")
     _judge_tail(tally, declared_end_s, fps)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import pickle
 import random
@@ -9,6 +10,7 @@ import struct
 import zlib
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import av
 import numpy as np
@@ -24,6 +26,9 @@ from ml.video import (
     sniff_video_container,
     write_test_video,
 )
+
+if TYPE_CHECKING:
+    from _typeshed import ReadableBuffer
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 GOPRO_DIR = SHARED_DATA / "gopro_gpmf_walk"
@@ -53,6 +58,8 @@ def _probe_error(path: Path, limits: VideoLimits | None = None) -> VideoError:
     assert error.code in VIDEO_ERROR_CODES
     assert error.detail
     assert error.fix
+    # Details go to the client, so they must not reveal where the server keeps files.
+    assert str(path.resolve().parent) not in error.detail
     return error
 
 
@@ -68,6 +75,34 @@ def _png_bytes() -> bytes:
         + chunk(b"IDAT", zlib.compress(b"\x00\x00"))
         + chunk(b"IEND", b"")
     )
+
+
+class _Sink(io.RawIOBase):
+    """A non-seekable output, so the Matroska muxer writes like a live recorder."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.data = bytearray()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, chunk: ReadableBuffer) -> int:
+        self.data += bytes(chunk)
+        return len(memoryview(chunk))
+
+
+def _remux_as_live_matroska(src: Path, dst: Path) -> Path:
+    sink = _Sink()
+    with av.open(str(src)) as source, av.open(sink, mode="w", format="matroska") as live:
+        video_in = source.streams.video[0]
+        video_out = live.add_stream_from_template(video_in)
+        for packet in source.demux(video_in):
+            if packet.size:
+                packet.stream = video_out
+                live.mux(packet)
+    dst.write_bytes(bytes(sink.data))
+    return dst
 
 
 _GPX = b'<?xml version="1.0"?>\n<gpx version="1.1" creator="t"><trk><trkseg/></trk></gpx>\n'
@@ -136,6 +171,22 @@ def test_portrait_video_fits_landscape_cap(tmp_path: Path) -> None:
     path = write_test_video(tmp_path / "portrait.mp4", width_px=180, height_px=320, duration_s=0.5)
     info = probe_video(path, VideoLimits(max_width_px=320, max_height_px=180))
     assert (info.width_px, info.height_px) == (180, 320)
+
+
+def test_live_matroska_without_duration_is_measured(videos: Path, tmp_path: Path) -> None:
+    live = _remux_as_live_matroska(videos / "clip.mkv", tmp_path / "live.mkv")
+    info = probe_video(live)
+    assert info.duration_s == pytest.approx(2.0, abs=1 / 30)
+    # Counted packet by packet, since nothing was declared.
+    assert (info.frame_count, info.frame_count_exact) == (60, True)
+    error = _probe_error(live, VideoLimits(max_duration_s=1.5))
+    assert error.code == "too_long"
+
+
+def test_zero_padding_after_the_last_box_is_accepted(videos: Path, tmp_path: Path) -> None:
+    path = tmp_path / "padded.mp4"
+    path.write_bytes((videos / "moov_end.mp4").read_bytes() + bytes(4))
+    assert probe_video(path).frame_count == 60
 
 
 def test_video_info_json_round_trip(videos: Path) -> None:
@@ -319,9 +370,18 @@ def test_limits_must_be_positive() -> None:
         VideoLimits(timeout_s=0)
 
 
-def test_writer_is_deterministic_per_seed(tmp_path: Path) -> None:
-    first = write_test_video(tmp_path / "1.mp4", duration_s=0.5, seed=3).read_bytes()
-    again = write_test_video(tmp_path / "2.mp4", duration_s=0.5, seed=3).read_bytes()
-    other = write_test_video(tmp_path / "3.mp4", duration_s=0.5, seed=4).read_bytes()
-    assert first == again
-    assert first != other
+def _decoded_frame(path: Path, index: int) -> np.ndarray:
+    with av.open(str(path)) as container:
+        for number, frame in enumerate(container.decode(video=0)):
+            if number == index:
+                return frame.to_ndarray(format="rgb24").astype(np.int16)
+    raise AssertionError(f"{path} has no frame {index}")
+
+
+def test_writer_pattern_is_deterministic_per_seed(tmp_path: Path) -> None:
+    # libx264's bytes are not bit-exact run to run in this build, so compare pixels.
+    first = _decoded_frame(write_test_video(tmp_path / "1.mp4", duration_s=0.5, seed=3), 10)
+    again = _decoded_frame(write_test_video(tmp_path / "2.mp4", duration_s=0.5, seed=3), 10)
+    other = _decoded_frame(write_test_video(tmp_path / "3.mp4", duration_s=0.5, seed=4), 10)
+    assert np.abs(first - again).mean() < 2.0
+    assert np.abs(first - other).mean() > 20.0
