@@ -84,7 +84,10 @@ def decode_cursor(cursor: str) -> tuple[datetime, str]:
     try:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
         created_iso, drive_id = json.loads(raw)
-        return datetime.fromisoformat(created_iso), str(drive_id)
+        created_at = datetime.fromisoformat(created_iso)
+        if created_at.tzinfo is None or not isinstance(drive_id, str):
+            raise ValueError("not a cursor this server issued")
+        return created_at, drive_id
     except (binascii.Error, ValueError, TypeError) as exc:
         raise Problem(
             400,

@@ -1,11 +1,14 @@
 """API models, kept apart from the tables: XCreate for input, XRead for output."""
 
+import re
 from datetime import datetime
 from typing import Any, Literal, Self
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from app.models import DriveState, FileKind, Role, UploadState
+
+_LABEL_KEY = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
 class Intrinsics(BaseModel):
@@ -56,8 +59,11 @@ class DriveCreate(BaseModel):
         if len(labels) > 50:
             raise ValueError("at most 50 labels")
         for key, value in labels.items():
-            if not 1 <= len(key) <= 64 or len(value) > 256:
-                raise ValueError(f"label {key[:64]!r}: keys 1-64 chars, values up to 256")
+            # Keys stay filterable (`label=key:value`, JSON paths): no ':' quotes or spaces.
+            if not _LABEL_KEY.match(key) or len(value) > 256:
+                raise ValueError(
+                    f"label {key[:64]!r}: keys are 1-64 of A-Z a-z 0-9 _ . -, values up to 256"
+                )
         return labels
 
 

@@ -119,7 +119,9 @@ def parse_int_header(value: str | None, name: str, *, required: bool = True) -> 
             fix=f"Send {name} as a non-negative integer.",
             field=name,
         )
-    if not (value.isascii() and value.isdigit()):  # "²".isdigit() is True
+    # ASCII only ("²".isdigit() is True) and at most 19 digits: anything longer cannot be a
+    # byte count and int() refuses strings over 4300 digits.
+    if not (value.isascii() and value.isdigit()) or len(value) > 19:
         raise Problem(
             400,
             f"invalid_{name.lower().replace('-', '_')}",

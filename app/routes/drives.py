@@ -1,6 +1,6 @@
 """/v1/drives: a phone creates a drive, then uploads its files; admins list and delete."""
 
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
@@ -22,7 +22,7 @@ def create_drive(body: DriveCreate, principal: DeviceAuth, session: SessionDep) 
     drive = Drive(
         fleet_id=principal.fleet_id,
         device_id=body.device_id,
-        started_at=body.started_at,
+        started_at=body.started_at.astimezone(UTC),
         started_at_utcoffset_min=int(offset.total_seconds() // 60) if offset else 0,
         camera=body.camera.model_dump(mode="json", exclude_none=True),
         labels=body.labels,

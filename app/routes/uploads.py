@@ -294,11 +294,7 @@ async def patch_upload(
     assert offset is not None
     checksum = parse_checksum(upload_checksum)
 
-    def _owned() -> None:
-        with session_scope(factory) as session:
-            _load(session, principal.fleet_id, upload_id)
-
-    await run_in_threadpool(_owned)
+    await run_in_threadpool(_live_detached, factory, upload_id, principal.fleet_id)
     new_offset = await _receive(request, factory, settings, storage, upload_id, offset, checksum)
     expires = utcnow() + timedelta(seconds=settings.upload_expiry_s)
     return Response(
@@ -319,12 +315,13 @@ async def _receive(
     """Append the body at `offset` under the upload's lock; finalize on the last byte."""
     root = settings.resolved_upload_dir
     data_path = partial_paths(root, upload_id)[0]
+    # Checked before the lock too, so requests to finished uploads never recreate lock files.
+    if (done := await _finished_offset(factory, upload_id, offset)) is not None:
+        return done
     with upload_lock(root, upload_id):
+        if (done := await _finished_offset(factory, upload_id, offset)) is not None:
+            return done
         upload = await run_in_threadpool(_live_detached, factory, upload_id)
-        if upload.state == UploadState.complete.value:
-            if offset == upload.length_bytes:
-                return offset  # a retried final PATCH: already done, nothing to write
-            raise _offset_conflict(offset, upload.length_bytes)
         if offset != upload.offset_bytes:
             raise _offset_conflict(offset, upload.offset_bytes)
         remaining = upload.length_bytes - offset
@@ -369,6 +366,18 @@ async def _receive(
         return new_offset
 
 
+async def _finished_offset(
+    factory: sessionmaker[Session], upload_id: str, offset: int
+) -> int | None:
+    """The offset to report for a complete upload (a retried final PATCH), else None."""
+    upload = await run_in_threadpool(_live_detached, factory, upload_id)
+    if upload.state != UploadState.complete.value:
+        return None
+    if offset != upload.length_bytes:
+        raise _offset_conflict(offset, upload.length_bytes)
+    return offset
+
+
 def _digest(hasher: Any) -> bytes | None:
     return None if hasher is None else bytes(hasher.digest())
 
@@ -390,11 +399,14 @@ def _truncate(path: Path, size: int) -> None:
         f.flush()
 
 
-def _live_detached(factory: sessionmaker[Session], upload_id: str) -> Upload:
+def _live_detached(
+    factory: sessionmaker[Session], upload_id: str, fleet_id: str | None = None
+) -> Upload:
+    """The upload in its own short transaction (none is held while bytes stream)."""
     with session_scope(factory) as session:
         upload = session.get(Upload, upload_id)
-        if upload is None:
-            raise Problem(404, "upload_not_found", f"No upload {upload_id!r}.", field="upload_id")
+        if upload is None or (fleet_id is not None and upload.fleet_id != fleet_id):
+            upload = _load(session, fleet_id or "", upload_id)  # raises the 404
         if upload.state in GONE_STATES:
             raise _gone(upload)
         _check_not_expired(upload)
@@ -452,12 +464,24 @@ def _discard_partial(settings: Settings, upload_id: str) -> None:
 def terminate_upload(
     upload_id: str,
     principal: DeviceAuth,
-    session: SessionDep,
+    factory: SessionFactoryDep,
     settings: SettingsDep,
     tus_resumable: TusHeader = None,
 ) -> Response:
     check_tus_resumable(tus_resumable)
-    upload = _live(session, principal.fleet_id, upload_id)
+    root = settings.resolved_upload_dir
+    _refuse_if_complete(_live_detached(factory, upload_id, principal.fleet_id))
+    # Committed before the lock is released, so no PATCH can slip in and write again.
+    with upload_lock(root, upload_id), session_scope(factory) as session:
+        upload = _live(session, principal.fleet_id, upload_id)
+        _refuse_if_complete(upload)
+        upload.state = UploadState.terminated.value
+    _discard_partial(settings, upload_id)
+    RUNNING_SHA256.pop(upload_id, None)
+    return Response(status_code=204)
+
+
+def _refuse_if_complete(upload: Upload) -> None:
     if upload.state == UploadState.complete.value:
         raise Problem(
             409,
@@ -466,10 +490,3 @@ def terminate_upload(
             fix="Delete the drive (DELETE /v1/drives/{id}) to remove its files.",
             field="upload_id",
         )
-    root = settings.resolved_upload_dir
-    with upload_lock(root, upload_id):
-        upload.state = UploadState.terminated.value
-        session.flush()
-        _discard_partial(settings, upload_id)
-    RUNNING_SHA256.pop(upload_id, None)
-    return Response(status_code=204)
