@@ -191,6 +191,7 @@ def finalize_upload(
     if track is not None:
         _set_track(session, storage, drive, track)
     upload.state = UploadState.complete.value
+    upload.offset_bytes = upload.length_bytes
     upload.drive_file_id = drive_file.id
     refresh_drive_state(drive)
     return drive_file

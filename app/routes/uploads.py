@@ -360,9 +360,12 @@ async def _receive(
         new_offset = offset + kept
         if file_hash is not None:
             RUNNING_SHA256[upload_id] = (new_offset, file_hash)
-        await run_in_threadpool(_save_offset, factory, settings, upload_id, new_offset)
-        if new_offset == upload.length_bytes and not result.disconnected:
+        if new_offset == upload.length_bytes:
+            # Offset and state change together: a HEAD never shows a full offset for an upload
+            # that may still be rejected.
             await run_in_threadpool(_complete, factory, settings, storage, upload_id, data_path)
+        else:
+            await run_in_threadpool(_save_offset, factory, settings, upload_id, new_offset)
         return new_offset
 
 
