@@ -52,6 +52,27 @@ class Settings(BaseSettings):
         default_factory=list, description="Browser origins allowed to call the API (tus-js-client)."
     )
     log_level: str = Field("info", description="Log level of the service.")
+    broker_url: str = Field(
+        "",
+        description="Celery broker: redis://..., amqp://...; empty means kombu's filesystem "
+        "transport under <data_dir>/broker (no server).",
+    )
+    job_lease_s: float = Field(
+        30.0, description="A running job's lease; a worker silent this long has lost it."
+    )
+    job_heartbeat_s: float = Field(
+        2.0, description="How often a worker renews its lease and reads cancel requests."
+    )
+    job_sweep_interval_s: float = Field(
+        5.0, description="How often the sweeper requeues lost jobs and re-sends lost messages."
+    )
+    job_redispatch_after_s: float = Field(
+        30.0, description="A queued job no worker took for this long is sent again."
+    )
+    job_max_attempts: int = Field(3, description="Default attempts before a job is dead.")
+    job_retry_backoff_s: float = Field(
+        2.0, description="Delay before a failed attempt runs again (doubles each attempt)."
+    )
 
     @field_validator("tus_max_size_bytes", "upload_expiry_s")
     @classmethod
@@ -67,6 +88,10 @@ class Settings(BaseSettings):
     @cached_property
     def resolved_storage_url(self) -> str:
         return self.storage_url or (self.data_dir / "blobs").resolve().as_uri()
+
+    @cached_property
+    def resolved_broker_dir(self) -> Path:
+        return (self.data_dir / "broker").resolve()
 
     @cached_property
     def resolved_upload_dir(self) -> Path:

@@ -9,6 +9,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.auth import Principal, authenticate, check_role
 from app.config import Settings
 from app.db import session_scope
+from app.jobs import JobQueue
 from app.models import Role
 from app.storage import Storage
 
@@ -46,6 +47,14 @@ def get_session(request: Request) -> Iterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 StorageDep = Annotated[Storage, Depends(get_storage)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def get_jobs(request: Request) -> JobQueue:
+    jobs: JobQueue = request.app.state.jobs
+    return jobs
+
+
+JobsDep = Annotated[JobQueue, Depends(get_jobs)]
 SessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_sessionmaker)]
 
 

@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session, selectinload
 
 from app.db import on_commit
 from app.errors import Problem
-from app.models import Blob, Drive, DriveFile, Upload, UploadState
+from app.models import Blob, Drive, DriveFile, Job, Upload, UploadState
 from app.schemas import DriveFileRead, DriveRead, TrackSummary, UploadRead
 from app.storage import Storage
 from app.tus import partial_paths
@@ -75,8 +75,8 @@ def drive_read(drive: Drive) -> DriveRead:
     )
 
 
-def encode_cursor(drive: Drive) -> str:
-    raw = json.dumps([drive.created_at.isoformat(), drive.id]).encode()
+def encode_cursor(row: Drive | Job) -> str:
+    raw = json.dumps([row.created_at.isoformat(), row.id]).encode()
     return base64.urlsafe_b64encode(raw).decode().rstrip("=")
 
 

@@ -16,7 +16,8 @@ from starlette.routing import BaseRoute
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers
-from app.routes import drives, health, keys, uploads
+from app.jobs import JobQueue, make_celery
+from app.routes import drives, health, jobs, keys, uploads
 from app.storage import make_storage
 from app.sweep import sweep_expired_uploads
 from app.tus import TUS_EXPOSED_HEADERS, TusHeadersMiddleware
@@ -63,6 +64,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.storage = make_storage(settings.resolved_storage_url)
+    app.state.jobs = JobQueue(settings, app.state.sessionmaker, make_celery(settings))
     sweeper = asyncio.create_task(_sweep_forever(app, settings.sweep_interval_s))
     try:
         yield
@@ -92,7 +94,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_headers=["*"],
             expose_headers=TUS_EXPOSED_HEADERS,
         )
-    for module in (health, keys, drives, uploads):
+    for module in (health, keys, drives, uploads, jobs):
         app.include_router(module.router)
     return app
 

@@ -6,7 +6,7 @@ from typing import Any, Literal, Self
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from app.models import DriveState, FileKind, Role, UploadState
+from app.models import DriveState, FileKind, JobStatus, Role, UploadState
 
 _LABEL_KEY = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
@@ -157,3 +157,36 @@ class Health(BaseModel):
     status: Literal["ok"]
     database: Literal["ok"]
     version: str
+
+
+class JobRead(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    kind: str
+    queue: str
+    status: JobStatus
+    payload: dict[str, Any]
+    attempts: int
+    max_attempts: int
+    progress: float
+    progress_message: str
+    log_tail: str
+    result: dict[str, Any] | None
+    error: str | None
+    idempotency_key: str | None
+    concurrency_key: str | None
+    parent_id: str | None
+    drive_id: str | None
+    worker_id: str | None
+    cancel_requested: bool
+    lease_expires_at: datetime | None
+    heartbeat_at: datetime | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
+class JobPage(BaseModel):
+    items: list[JobRead]
+    next_cursor: str | None

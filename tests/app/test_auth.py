@@ -12,7 +12,8 @@ from sqlalchemy import select
 from app.config import Settings
 from app.deps import RequireRole
 from app.main import PUBLIC_ROUTES, create_app, iter_api_routes
-from app.models import ApiKey, Role
+from app.db import make_engine, make_sessionmaker, session_scope
+from app.models import ApiKey, Job, Role
 from tests.conftest import FleetKeys, drive_body
 
 TUS = {"Tus-Resumable": "1.0.0"}
@@ -39,7 +40,18 @@ def _routes(settings: Settings) -> list[tuple[str, str, APIRoute]]:
     ]
 
 
-def _objects(http: httpx.Client, fleet: FleetKeys) -> dict[str, str]:
+def _job(settings: Settings, fleet: FleetKeys) -> str:
+    engine = make_engine(settings.resolved_database_url)
+    with session_scope(make_sessionmaker(engine)) as session:
+        job = Job(fleet_id=fleet.id, kind="test.write", status="failed")
+        session.add(job)
+        session.flush()
+        job_id = job.id
+    engine.dispose()
+    return job_id
+
+
+def _objects(http: httpx.Client, fleet: FleetKeys, settings: Settings) -> dict[str, str]:
     """One object of each kind in `fleet`, to fill path parameters."""
     drive = http.post("/v1/drives", json=drive_body(), headers=fleet.headers()).json()
     meta = ",".join(
@@ -61,6 +73,7 @@ def _objects(http: httpx.Client, fleet: FleetKeys) -> dict[str, str]:
         "drive_id": drive["id"],
         "upload_id": resp.headers["Location"].rsplit("/", 1)[1],
         "key_id": next(k["id"] for k in keys if k["role"] == "driver"),
+        "job_id": _job(settings, fleet),
     }
 
 
@@ -85,7 +98,7 @@ def _call(
 def test_every_route_checks_key_role_and_fleet(
     settings: Settings, http: httpx.Client, fleet: FleetKeys, other_fleet: FleetKeys
 ) -> None:
-    params = _objects(http, fleet)
+    params = _objects(http, fleet, settings)
     walked = 0
     for method, path, route in _routes(settings):
         roles = _roles(route)
@@ -113,9 +126,9 @@ def test_every_route_checks_key_role_and_fleet(
 
 
 def test_fleet_objects_stay_after_the_walk(
-    http: httpx.Client, fleet: FleetKeys, other_fleet: FleetKeys
+    settings: Settings, http: httpx.Client, fleet: FleetKeys, other_fleet: FleetKeys
 ) -> None:
-    params = _objects(http, fleet)
+    params = _objects(http, fleet, settings)
     listing = http.get("/v1/drives", headers=other_fleet.headers()).json()
     assert params["drive_id"] not in {d["id"] for d in listing["items"]}
     assert (
