@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.errors import Problem
+from app.jobs import HANDLERS, JobQueue, JobSpec
 from app.models import Blob, Drive, DriveFile, DriveState, FileKind, Upload, UploadState
 from app.storage import Storage, blob_key
 from ml.gps import GpsError, Track, parse_gps, sniff_gps_format, track_from_mp4, write_track_csv
@@ -138,10 +139,35 @@ def gps_summary(track: Track) -> dict[str, object]:
     }
 
 
+ANNOTATE_KIND = "annotate.drive"
+
+
+def _enqueue_annotation(session: Session, jobs: JobQueue, drive: Drive) -> None:
+    """The outbox: the job is recorded in the transaction that makes the drive `uploaded`.
+
+    Only once annotation is registered as a job kind (its own issue); keyed by drive and track
+    so a re-upload of the same data never annotates twice.
+    """
+    if ANNOTATE_KIND not in HANDLERS:
+        return
+    jobs.enqueue(
+        session,
+        JobSpec(
+            kind=ANNOTATE_KIND,
+            fleet_id=drive.fleet_id,
+            payload={"drive_id": drive.id},
+            idempotency_key=f"{ANNOTATE_KIND}:{drive.id}:{drive.track_sha256}",
+            drive_id=drive.id,
+            queue=HANDLERS[ANNOTATE_KIND].queue,
+        ),
+    )
+
+
 def finalize_upload(
     session: Session,
     storage: Storage,
     settings: Settings,
+    jobs: JobQueue,
     upload: Upload,
     data_path: Path,
     file_sha256: str,
@@ -193,5 +219,8 @@ def finalize_upload(
     upload.state = UploadState.complete.value
     upload.offset_bytes = upload.length_bytes
     upload.drive_file_id = drive_file.id
+    was_uploaded = drive.state == DriveState.uploaded.value
     refresh_drive_state(drive)
+    if drive.state == DriveState.uploaded.value and not was_uploaded:
+        _enqueue_annotation(session, jobs, drive)
     return drive_file

@@ -17,6 +17,7 @@ from app.deps import DeviceAuth, SessionDep, SessionFactoryDep, SettingsDep, Sto
 from app.drives import get_drive, upload_read
 from app.errors import Problem
 from app.ingest import finalize_upload, sha256_file
+from app.jobs import JobQueue
 from app.models import FileKind, Upload, UploadState, utcnow
 from app.schemas import UploadRead
 from app.storage import Storage
@@ -363,7 +364,10 @@ async def _receive(
         if new_offset == upload.length_bytes:
             # Offset and state change together: a HEAD never shows a full offset for an upload
             # that may still be rejected.
-            await run_in_threadpool(_complete, factory, settings, storage, upload_id, data_path)
+            jobs: JobQueue = request.app.state.jobs
+            await run_in_threadpool(
+                _complete, factory, settings, storage, jobs, upload_id, data_path
+            )
         else:
             await run_in_threadpool(_save_offset, factory, settings, upload_id, new_offset)
         return new_offset
@@ -431,6 +435,7 @@ def _complete(
     factory: sessionmaker[Session],
     settings: Settings,
     storage: Storage,
+    jobs: JobQueue,
     upload_id: str,
     data_path: Path,
 ) -> None:
@@ -444,7 +449,7 @@ def _complete(
             else sha256_file(data_path)
         )
         try:
-            finalize_upload(session, storage, settings, upload, data_path, file_sha256)
+            finalize_upload(session, storage, settings, jobs, upload, data_path, file_sha256)
         except Problem as problem:
             session.rollback()
             upload = session.get(Upload, upload_id)

@@ -267,3 +267,37 @@ def test_every_gps_format_uploads(http: httpx.Client, fleet: FleetKeys, shared_d
         drive = http.get(f"/v1/drives/{drive_id}", headers=fleet.headers()).json()
         assert (drive["track"]["source"], drive["track"]["points"]) == (fmt, points)
         assert drive["files"][0]["info"]["points"] == points
+
+
+def test_the_upload_that_completes_a_drive_records_its_annotation_job(
+    http: httpx.Client,
+    fleet: FleetKeys,
+    small_mp4: bytes,
+    settings: Settings,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from app.db import make_engine, make_sessionmaker, session_scope
+    from app.jobs import HANDLERS, HandlerInfo
+    from app.models import Job
+
+    factory = make_sessionmaker(make_engine(settings.resolved_database_url))
+
+    def jobs_of_drive() -> list[tuple[str, dict[str, str]]]:
+        with session_scope(factory) as session:
+            rows = session.scalars(select(Job).where(Job.drive_id == drive_id)).all()
+            return [(j.kind, j.payload) for j in rows]
+
+    # Until the annotation issue lands its handler, register one so the outbox is live.
+    monkeypatch.setitem(HANDLERS, "annotate.drive", HandlerInfo(lambda ctx: None, "cpu"))
+    drive_id = _new_drive(http, fleet)
+    assert (
+        tus.upload(http, fleet.headers(), drive_id, "video", small_mp4, "v.mp4").status_code == 204
+    )
+    assert jobs_of_drive() == []
+    assert tus.upload(http, fleet.headers(), drive_id, "gps", GOOD_GPX, "g.gpx").status_code == 204
+    drive = http.get(f"/v1/drives/{drive_id}", headers=fleet.headers()).json()
+    assert drive["state"] == "uploaded"
+    assert jobs_of_drive() == [("annotate.drive", {"drive_id": drive_id})]
+    # The same GPS again changes nothing: no second annotation job.
+    assert tus.upload(http, fleet.headers(), drive_id, "gps", GOOD_GPX, "g.gpx").status_code == 204
+    assert len(jobs_of_drive()) == 1
