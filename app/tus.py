@@ -108,10 +108,8 @@ def check_sha256_hex(value: str, field: str) -> str:
     return value
 
 
-def parse_int_header(value: str | None, name: str, *, required: bool = True) -> int | None:
+def parse_int_header(value: str | None, name: str) -> int:
     if value is None:
-        if not required:
-            return None
         raise Problem(
             400,
             f"missing_{name.lower().replace('-', '_')}",

@@ -178,7 +178,6 @@ async def create_upload(
             field="Upload-Defer-Length",
         )
     length = parse_int_header(upload_length, "Upload-Length")
-    assert length is not None
     meta = parse_metadata(upload_metadata)
     fields = _validate_creation(settings, length, meta)
     checksum = parse_checksum(upload_checksum)
@@ -292,7 +291,6 @@ async def patch_upload(
             field="Content-Type",
         )
     offset = parse_int_header(upload_offset, "Upload-Offset")
-    assert offset is not None
     checksum = parse_checksum(upload_checksum)
 
     await run_in_threadpool(_live_detached, factory, upload_id, principal.fleet_id)
