@@ -10,9 +10,9 @@ from fastapi.routing import APIRoute
 from sqlalchemy import select
 
 from app.config import Settings
+from app.db import make_engine, make_sessionmaker, session_scope
 from app.deps import RequireRole
 from app.main import PUBLIC_ROUTES, create_app, iter_api_routes
-from app.db import make_engine, make_sessionmaker, session_scope
 from app.models import ApiKey, Job, Role
 from tests.conftest import FleetKeys, drive_body
 
