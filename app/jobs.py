@@ -40,7 +40,7 @@ def make_celery(settings: Settings) -> Celery:
     broker = settings.broker_url
     if not broker:
         root = settings.resolved_broker_dir
-        for sub in ("queue", "processed"):
+        for sub in ("queue", "processed", "control"):
             (root / sub).mkdir(parents=True, exist_ok=True)
         broker = "filesystem://"
         options = {
@@ -48,6 +48,8 @@ def make_celery(settings: Settings) -> Celery:
             "data_folder_out": str(root / "queue"),
             "processed_folder": str(root / "processed"),
             "store_processed": False,
+            # Else kombu keeps its exchange files in the working directory.
+            "control_folder": str(root / "control"),
         }
     celery = Celery("navloc", broker=broker, set_as_current=False)
     celery.conf.update(
