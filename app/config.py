@@ -7,7 +7,7 @@ so `navloc serve` needs no server installed.
 from functools import cached_property
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 GIB = 1024**3
@@ -21,7 +21,18 @@ class Settings(BaseSettings):
         "", description="SQLAlchemy URL; empty means SQLite at <data_dir>/navloc.db."
     )
     storage_url: str = Field(
-        "", description="Blob store as a file:/// URL (default <data_dir>/blobs)."
+        "",
+        description="Blob store: file:///path or s3://bucket/prefix (default <data_dir>/blobs).",
+    )
+    s3_endpoint_url: str = Field(
+        "", description="S3-compatible endpoint (MinIO, Ceph); empty means AWS S3."
+    )
+    s3_region: str = Field("us-east-1", description="S3 region.")
+    s3_access_key_id: str = Field(
+        "", description="S3 access key id; empty: boto3's chain (AWS_ACCESS_KEY_ID, roles)."
+    )
+    s3_secret_access_key: SecretStr = Field(
+        SecretStr(""), description="S3 secret; empty: boto3's chain (AWS_SECRET_ACCESS_KEY)."
     )
     upload_dir: Path | None = Field(
         None, description="Partial tus uploads (default <data_dir>/uploads); local disk."

@@ -19,7 +19,7 @@ from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers
 from app.jobs import JobQueue, make_celery
 from app.routes import drives, health, jobs, keys, uploads
-from app.storage import make_storage
+from app.storage import storage_from_settings
 from app.sweep import sweep_expired_uploads
 from app.tus import TUS_EXPOSED_HEADERS, TusHeadersMiddleware
 
@@ -64,7 +64,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     engine = make_engine(settings.resolved_database_url)
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)
-    app.state.storage = make_storage(settings.resolved_storage_url)
+    app.state.storage = storage_from_settings(settings)
     app.state.jobs = JobQueue(settings, app.state.sessionmaker, make_celery(settings))
     sweeper = asyncio.create_task(_sweep_forever(app, settings.sweep_interval_s))
     try:

@@ -4,13 +4,20 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import BinaryIO, Protocol
+from typing import TYPE_CHECKING, BinaryIO, Protocol
 from urllib.parse import urlparse
 from urllib.request import url2pathname
 
+if TYPE_CHECKING:
+    from app.config import Settings
+
 
 class Storage(Protocol):
-    """Keys are '/'-separated relative paths; writes are atomic (never half an object)."""
+    """Keys are '/'-separated relative paths; writes are atomic (never half an object).
+
+    Every backend: a missing key raises FileNotFoundError from get_bytes and open_read, exists()
+    says False and delete() is a no-op; a key that escapes the store raises ValueError.
+    """
 
     def put_file(self, key: str, src: Path) -> None: ...
     def put_bytes(self, key: str, data: bytes) -> None: ...
@@ -70,12 +77,44 @@ class LocalStorage:
         self._path(key).unlink(missing_ok=True)
 
 
-def make_storage(url: str) -> Storage:
+def make_storage(
+    url: str,
+    *,
+    s3_endpoint_url: str = "",
+    s3_region: str = "us-east-1",
+    s3_access_key_id: str = "",
+    s3_secret_access_key: str = "",
+) -> Storage:
+    """file:///path (or a bare path) or s3://bucket/prefix. Empty S3 credentials fall back to
+    boto3's chain (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, ~/.aws, instance roles)."""
     parsed = urlparse(url)
     if parsed.scheme == "file":
         return LocalStorage(Path(url2pathname(parsed.path)))
     if parsed.scheme == "" and url:
         return LocalStorage(Path(url))
+    if parsed.scheme == "s3":
+        # Imported here so the embedded default never loads boto3.
+        from app.storage_s3 import S3Storage
+
+        return S3Storage.from_url(
+            url,
+            s3_endpoint_url or None,
+            s3_region,
+            access_key_id=s3_access_key_id or None,
+            secret_access_key=s3_secret_access_key or None,
+        )
     raise ValueError(
-        f"NAVLOC_STORAGE_URL {url!r}: unsupported scheme {parsed.scheme!r}; use file:///path"
+        f"NAVLOC_STORAGE_URL {url!r}: unsupported scheme {parsed.scheme!r}; "
+        "use file:///path or s3://bucket/prefix"
+    )
+
+
+def storage_from_settings(settings: "Settings") -> Storage:
+    """The one place the API and the workers turn Settings into a Storage."""
+    return make_storage(
+        settings.resolved_storage_url,
+        s3_endpoint_url=settings.s3_endpoint_url,
+        s3_region=settings.s3_region,
+        s3_access_key_id=settings.s3_access_key_id,
+        s3_secret_access_key=settings.s3_secret_access_key.get_secret_value(),
     )

@@ -14,7 +14,7 @@ import app.tasks  # noqa: F401  (registers the handlers)
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker
 from app.jobs import TASK_NAME, JobQueue, JobRunner, make_celery
-from app.storage import make_storage
+from app.storage import storage_from_settings
 
 log = logging.getLogger(__name__)
 settings = Settings()
@@ -27,7 +27,7 @@ def _runner() -> JobRunner:
     # Built lazily in each pool process (after fork), never shared across a fork.
     factory = make_sessionmaker(make_engine(settings.resolved_database_url))
     queue = JobQueue(settings, factory, celery_app)
-    return JobRunner(queue, make_storage(settings.resolved_storage_url))
+    return JobRunner(queue, storage_from_settings(settings))
 
 
 @celery_app.task(name=TASK_NAME, acks_late=True, ignore_result=True)
