@@ -70,6 +70,7 @@ def drive_read(drive: Drive) -> DriveRead:
         files=[DriveFileRead.model_validate(f) for f in drive.files],
         uploads=[upload_read(u) for u in drive.uploads],
         track=track,
+        annotation=drive.annotation,
         created_at=drive.created_at,
         updated_at=drive.updated_at,
     )

@@ -62,6 +62,9 @@ class DriveState(enum.StrEnum):
     created = "created"
     uploading = "uploading"
     uploaded = "uploaded"
+    annotating = "annotating"
+    annotated = "annotated"
+    failed = "failed"
 
 
 class FileKind(enum.StrEnum):
@@ -144,6 +147,8 @@ class Drive(Base):
     track_sha256: Mapped[str | None] = mapped_column(ForeignKey("blobs.sha256"), nullable=True)
     track_points: Mapped[int | None] = mapped_column(nullable=True)
     track_source: Mapped[str | None] = mapped_column(String(20), nullable=True)
+    # Summary of the latest annotation (job, clock offset, counts) or why it failed.
+    annotation: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
 

@@ -113,6 +113,9 @@ class DriveRead(BaseModel):
     files: list[DriveFileRead]
     uploads: list[UploadRead]
     track: TrackSummary | None
+    annotation: dict[str, Any] | None = Field(
+        None, description="Latest annotation: job, clock offset, label counts; or its failure."
+    )
     created_at: datetime
     updated_at: datetime
 
