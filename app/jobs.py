@@ -9,12 +9,14 @@
   unique indexes in the database.
 """
 
+import hashlib
 import logging
 import socket
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 from celery import Celery
@@ -302,12 +304,22 @@ class JobContext:
     def write_artifact(self, name: str, data: bytes) -> str:
         """Stored under a key fixed by job and name (a re-run overwrites, never duplicates);
         recorded on the job only if it succeeds."""
-        import hashlib
-
         key = f"jobs/{self.job_id}/{name}"
         self.storage.put_bytes(key, data)
         self.artifacts = [a for a in self.artifacts if a[0] != name]
         self.artifacts.append((name, key, hashlib.sha256(data).hexdigest(), len(data)))
+        return key
+
+    def write_artifact_file(self, name: str, path: Path) -> str:
+        """Like write_artifact, for a file too large to hold in memory."""
+        key = f"jobs/{self.job_id}/{name}"
+        digest = hashlib.sha256()
+        with path.open("rb") as f:
+            while chunk := f.read(1 << 20):
+                digest.update(chunk)
+        self.storage.put_file(key, path)
+        self.artifacts = [a for a in self.artifacts if a[0] != name]
+        self.artifacts.append((name, key, digest.hexdigest(), path.stat().st_size))
         return key
 
     def take_log(self) -> list[str]:

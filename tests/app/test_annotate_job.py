@@ -1,0 +1,80 @@
+"""annotate.drive end to end: upload -> outbox job -> a real worker -> annotated drive."""
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from app.cli import migrate
+from app.main import create_app
+from app.server import serve_in_thread
+from app.storage import make_storage
+from tests import tus_helpers as tus
+from tests.conftest import FleetKeys, drive_body, new_fleet
+from tests.jobs_helpers import fast_settings, make_worker, wait_for
+
+GOPRO_CAMERA = {
+    "fps": 29.97,
+    "width_px": 848,
+    "height_px": 480,
+    "hfov_deg": 118,
+    "mount_height_m": 1.3,
+}
+
+
+@pytest.fixture
+def stack(tmp_path: Path, database_factory) -> Iterator[tuple[httpx.Client, FleetKeys, Path]]:  # type: ignore[no-untyped-def]
+    settings = fast_settings(tmp_path / "var", database_factory())
+    migrate(settings)
+    keys = new_fleet(settings)
+    worker = make_worker("annotate", settings.data_dir, settings.resolved_database_url, tmp_path)
+    with (
+        serve_in_thread(create_app(settings)) as url,
+        httpx.Client(base_url=url, timeout=60) as http,
+    ):
+        worker.start().wait_ready()
+        try:
+            yield http, keys, settings.data_dir
+        finally:
+            worker.stop()
+
+
+def _wait_annotated(http: httpx.Client, keys: FleetKeys, drive_id: str) -> dict[str, object]:
+    def done() -> dict[str, object] | None:
+        drive: dict[str, object] = http.get(f"/v1/drives/{drive_id}", headers=keys.headers()).json()
+        return drive if drive["state"] in ("annotated", "failed") else None
+
+    return wait_for(done, 180, 0.5, "the drive to be annotated")
+
+
+def test_gopro_drive_is_annotated_by_a_worker(
+    stack: tuple[httpx.Client, FleetKeys, Path], shared_data: Path
+) -> None:
+    http, keys, data_dir = stack
+    drive = http.post(
+        "/v1/drives",
+        json=drive_body(camera=GOPRO_CAMERA, started_at="2019-05-06T18:15:07Z"),
+        headers=keys.headers(),
+    ).json()
+    video = (shared_data / "gopro_gpmf_walk" / "gopro_hero7_walk.mp4").read_bytes()
+    assert (
+        tus.upload(http, keys.headers(), drive["id"], "video", video, "hero7.mp4").status_code
+        == 204
+    )
+
+    annotated = _wait_annotated(http, keys, drive["id"])
+    assert annotated["state"] == "annotated", annotated["annotation"]
+    summary = annotated["annotation"]
+    assert isinstance(summary, dict)
+    assert 110 <= summary["frames"] <= 120
+    assert {"labels.npz", "report.json", "annotation.png"} <= set(summary["artifacts"])
+
+    jobs = http.get(
+        "/v1/jobs", params={"drive_id": drive["id"]}, headers=keys.headers("admin")
+    ).json()
+    [job] = jobs["items"]
+    assert (job["kind"], job["status"], job["progress"]) == ("annotate.drive", "succeeded", 1.0)
+    assert job["result"]["frames"] == summary["frames"]
+    storage = make_storage((data_dir / "blobs").resolve().as_uri())
+    assert storage.get_bytes(f"jobs/{job['id']}/annotation.png")[:4] == b"\x89PNG"
