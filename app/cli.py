@@ -27,7 +27,8 @@ app.add_typer(keys_app, name="keys")
 app.add_typer(db_app, name="db")
 app.add_typer(uploads_app, name="uploads")
 app.add_typer(jobs_app, name="jobs")
-console = Console()
+# Wide enough for the demo's tables when output goes to a file or CI log.
+console = Console(width=None if sys.stdout.isatty() else 150)
 
 
 def _alembic_ini() -> Path:

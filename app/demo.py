@@ -8,6 +8,11 @@ recordings from ../shared/data are used when present; otherwise drives are gener
 import math
 import os
 import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -15,7 +20,7 @@ from typing import Any
 
 import gpxpy.gpx
 from rich.console import Console
-from rich.progress import Progress
+from rich.progress import Progress, TaskID
 from rich.table import Table
 
 from app.auth import create_key, get_or_create_fleet
@@ -137,8 +142,12 @@ def run_demo(data_dir: Path, console: Console) -> None:
     drives = _demo_drives(work)
     console.print(f"[bold]navloc demo[/]: {len(drives)} drives, data in {data_dir}")
     results: list[tuple[DemoDrive, dict[str, Any]]] = []
-    with serve_in_thread(create_app(settings)) as base_url, Progress(console=console) as progress:
-        console.print(f"server on {base_url} (SQLite + local blobs)")
+    with (
+        serve_in_thread(create_app(settings)) as base_url,
+        _worker(data_dir),
+        Progress(console=console) as progress,
+    ):
+        console.print(f"server on {base_url} (SQLite + local blobs) and one job worker")
         task = progress.add_task("uploading", total=sum(len(d.files) for d in drives))
         for drive in drives:
             created = create_drive(
@@ -162,7 +171,85 @@ def run_demo(data_dir: Path, console: Console) -> None:
                 )
                 progress.advance(task)
             results.append((drive, get_drive(base_url, keys[Role.admin], created["id"])))
-    _print_results(console, results)
+        _print_results(console, results)
+        annotate = progress.add_task("annotating (jobs)", total=len(results))
+        results = _wait_annotated(base_url, keys[Role.admin], results, progress, annotate)
+    _print_annotations(console, results, data_dir)
+
+
+@contextmanager
+def _worker(data_dir: Path) -> Iterator[None]:
+    """One Celery worker on the demo's embedded default, as `navloc serve` starts it."""
+    env = {**os.environ, "NAVLOC_DATA_DIR": str(data_dir), "NAVLOC_LOG_LEVEL": "warning"}
+    env.pop("NAVLOC_DATABASE_URL", None)
+    env.pop("NAVLOC_STORAGE_URL", None)
+    env.pop("NAVLOC_BROKER_URL", None)
+    log = (data_dir / "worker.log").open("wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "worker"], env=env, stdout=log, stderr=subprocess.STDOUT
+    )
+    try:
+        yield
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+        log.close()
+
+
+def _wait_annotated(
+    base_url: str,
+    key: str,
+    results: list[tuple[DemoDrive, dict[str, Any]]],
+    progress: Progress,
+    task: TaskID,
+    timeout_s: float = 600,
+) -> list[tuple[DemoDrive, dict[str, Any]]]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        fresh = [(d, get_drive(base_url, key, r["id"])) for d, r in results]
+        done = sum(r["state"] in ("annotated", "failed") for _, r in fresh)
+        progress.update(task, completed=done)
+        if done == len(fresh) or time.monotonic() > deadline:
+            return fresh
+        time.sleep(1.0)
+
+
+def _print_annotations(
+    console: Console, results: list[tuple[DemoDrive, dict[str, Any]]], data_dir: Path
+) -> None:
+    table = Table(title="automatic annotation (annotate.drive jobs)")
+    for column in ("drive", "state", "frames", "labelled / 7 s future", "clock offset", "plot"):
+        table.add_column(column)
+    plots = data_dir / "plots"
+    plots.mkdir(exist_ok=True)
+    for drive, read in results:
+        ann = read.get("annotation") or {}
+        plot = ""
+        if "job_id" in ann and "error" not in ann:
+            src = data_dir / "blobs" / "jobs" / ann["job_id"] / "annotation.png"
+            if src.is_file():
+                dest = plots / f"{read['id']}.png"
+                shutil.copyfile(src, dest)
+                plot = str(dest)
+        offset = (
+            f"{ann['clock_offset_s']:+.2f} s "
+            + (
+                "applied"
+                if ann["clock_offset_confident"]
+                else "flagged: " + ann["clock_offset_reason"]
+            )
+            if "clock_offset_s" in ann
+            else ann.get("error", "-")
+        )
+        table.add_row(
+            drive.name,
+            read["state"],
+            str(ann.get("frames", "-")),
+            f"{ann.get('frames_labelled', '-')} / {ann.get('frames_future_valid', '-')}",
+            offset,
+            plot,
+        )
+    console.print(table)
 
 
 def _print_results(console: Console, results: list[tuple[DemoDrive, dict[str, Any]]]) -> None:
