@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from celery import Celery
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -52,6 +52,8 @@ def make_celery(settings: Settings) -> Celery:
             "store_processed": False,
             # Else kombu keeps its exchange files in the working directory.
             "control_folder": str(root / "control"),
+            # kombu polls the folder once a second by default: one job a second per worker.
+            "polling_interval": 0.05,
         }
     celery = Celery("navloc", broker=broker, set_as_current=False)
     celery.conf.update(
@@ -128,11 +130,15 @@ class JobQueue:
             if job is not None:
                 return job
         if spec.concurrency_key is not None:
+            # Locked (on Postgres) so a worker cannot claim it between our read and commit,
+            # which would leave the data that prompted this enqueue unprocessed.
             return session.scalar(
-                select(Job).where(
+                select(Job)
+                .where(
                     Job.concurrency_key == spec.concurrency_key,
                     Job.status == JobStatus.queued.value,
                 )
+                .with_for_update()
             )
         return None
 
@@ -186,63 +192,102 @@ class JobQueue:
     def sweep(self) -> dict[str, int]:
         """Requeue jobs whose worker is gone, kill those out of attempts, resend lost messages."""
         now = utcnow()
-        requeued, dead = self._expire_leases(now)
+        lost = self._lost(now)
+        requeued: list[tuple[str, str]] = []
+        ended = 0
+        for job_id in lost:
+            # One transaction per job: one bad row must not stall every other recovery.
+            try:
+                outcome = self._recover(job_id, now)
+            except Exception:
+                log.exception("could not recover job %s", job_id)
+                continue
+            if outcome is None:
+                continue
+            if outcome[0] == JobStatus.queued.value:
+                requeued.append((job_id, outcome[1]))
+            else:
+                ended += 1
         resend = self._undelivered(now)
         self.dispatch(requeued + resend)
-        if requeued or dead or resend:
-            log.info("sweep: %d requeued, %d dead, %d resent", len(requeued), dead, len(resend))
-        return {"requeued": len(requeued), "dead": dead, "resent": len(resend)}
+        if requeued or ended or resend:
+            log.info("sweep: %d requeued, %d ended, %d resent", len(requeued), ended, len(resend))
+        return {"requeued": len(requeued), "ended": ended, "resent": len(resend)}
 
-    def _expire_leases(self, now: datetime) -> tuple[list[tuple[str, str]], int]:
-        requeued: list[tuple[str, str]] = []
-        dead = 0
+    def _lost(self, now: datetime) -> list[str]:
         with session_scope(self.factory) as session:
-            lost = session.scalars(
-                select(Job).where(Job.status == JobStatus.running.value, Job.lease_expires_at < now)
-            ).all()
-            for job in lost:
-                out_of_attempts = job.attempts >= job.max_attempts
-                values: dict[str, Any] = {
-                    "worker_id": None,
-                    "lease_expires_at": None,
-                    "log_tail": _append_log(job.log_tail, f"lease expired on {job.worker_id}"),
-                }
-                if out_of_attempts:
-                    values |= {
-                        "status": JobStatus.dead.value,
-                        "finished_at": now,
-                        "error": f"worker {job.worker_id} was lost on the last attempt "
-                        f"({job.attempts}/{job.max_attempts})",
-                    }
-                else:
-                    values |= {"status": JobStatus.queued.value, "not_before": None}
-                # Conditional on the same attempt: another sweeper may have been first.
-                done = session.execute(
-                    update(Job)
-                    .where(
-                        Job.id == job.id,
-                        Job.status == JobStatus.running.value,
-                        Job.attempts == job.attempts,
+            return list(
+                session.scalars(
+                    select(Job.id).where(
+                        Job.status == JobStatus.running.value, Job.lease_expires_at < now
                     )
-                    .values(**values)
-                ).rowcount  # type: ignore[attr-defined]
-                if done and out_of_attempts:
-                    dead += 1
-                elif done:
-                    requeued.append((job.id, job.queue))
-        return requeued, dead
+                )
+            )
+
+    def _recover(self, job_id: str, now: datetime) -> tuple[str, str] | None:
+        """A lost running job: cancelled if asked, dead after its last attempt, superseded if
+        a debounced successor already waits, else queued again. Returns (status, queue)."""
+        with session_scope(self.factory) as session:
+            job = session.get(Job, job_id)
+            if job is None or job.status != JobStatus.running.value:
+                return None  # another sweeper was first
+            if job.lease_expires_at is None or job.lease_expires_at >= now:
+                return None  # the worker came back and renewed it
+            status, error = self.next_status(session, job, f"worker {job.worker_id} was lost")
+            job.log_tail = _append_log(job.log_tail, f"lease expired on {job.worker_id}")
+            job.status = status.value
+            job.worker_id = None
+            job.lease_expires_at = None
+            job.not_before = None
+            if status is not JobStatus.queued:
+                job.finished_at = now
+                job.error = error
+            return job.status, job.queue
+
+    def next_status(self, session: Session, job: Job, why: str) -> tuple[JobStatus, str | None]:
+        """Where a job that stopped without success goes: queued again unless cancelled, out
+        of attempts, or covered by a debounced successor already waiting."""
+        if job.cancel_requested:
+            return JobStatus.cancelled, f"{why}; cancelled by an admin"
+        if job.attempts >= job.max_attempts:
+            return JobStatus.dead, f"{why} on the last attempt ({job.attempts}/{job.max_attempts})"
+        successor = self.waiting_successor(session, job)
+        if successor is not None:
+            # At most one waits per key: the waiting job covers this one's work.
+            return JobStatus.cancelled, f"{why}; superseded by queued job {successor}"
+        return JobStatus.queued, None
+
+    def waiting_successor(self, session: Session, job: Job) -> str | None:
+        if job.concurrency_key is None:
+            return None
+        return session.scalar(
+            select(Job.id).where(
+                Job.concurrency_key == job.concurrency_key,
+                Job.status == JobStatus.queued.value,
+                Job.id != job.id,
+            )
+        )
 
     def _undelivered(self, now: datetime) -> list[tuple[str, str]]:
-        stale = now - timedelta(seconds=self.settings.job_redispatch_after_s)
+        """Queued jobs no worker took: sent again, each less often the more it was sent, so a
+        long backlog does not fill the broker with copies."""
+        base_s = self.settings.job_redispatch_after_s
         with session_scope(self.factory) as session:
             rows = session.execute(
-                select(Job.id, Job.queue).where(
+                select(Job.id, Job.queue, Job.dispatches, Job.created_at, Job.dispatched_at).where(
                     Job.status == JobStatus.queued.value,
                     or_(Job.not_before.is_(None), Job.not_before <= now),
-                    or_(Job.dispatched_at.is_(None), Job.dispatched_at < stale),
+                    # Just-created jobs are being sent by their own transaction's hook.
+                    func.coalesce(Job.dispatched_at, Job.created_at)
+                    < now - timedelta(seconds=base_s),
                 )
             ).all()
-        return [(row.id, row.queue) for row in rows]
+        due = []
+        for row in rows:
+            backoff_s = base_s * 2 ** min(max(row.dispatches - 1, 0), 6)
+            if (row.dispatched_at or row.created_at) < now - timedelta(seconds=backoff_s):
+                due.append((row.id, row.queue))
+        return due
 
 
 class JobCancelled(Exception):  # noqa: N818  (a control-flow signal, not an error)
@@ -398,6 +443,7 @@ class JobRunner:
                         Job.id == job_id,
                         Job.status == JobStatus.queued.value,
                         or_(Job.not_before.is_(None), Job.not_before <= now),
+                        Job.cancel_requested.is_(False),
                     )
                     .values(
                         status=JobStatus.running.value,
@@ -406,7 +452,6 @@ class JobRunner:
                         lease_expires_at=lease,
                         heartbeat_at=now,
                         started_at=now,
-                        cancel_requested=False,
                     )
                 ).rowcount  # type: ignore[attr-defined]
                 if not claimed:
@@ -523,12 +568,12 @@ class JobRunner:
             if job is None:
                 return None  # lost the lease meanwhile; the new owner decides
             if status is None:
-                if job.attempts >= job.max_attempts:
-                    status = JobStatus.dead
-                else:
-                    status = JobStatus.queued
+                status, why = self.queue.next_status(session, job, error or "failed")
+                if status is JobStatus.queued:
                     delay_s = self.settings.job_retry_backoff_s * 2 ** (job.attempts - 1)
                     retry_at = now + timedelta(seconds=delay_s)
+                elif status is JobStatus.cancelled:
+                    error = why  # dead keeps the attempt's own error
             job.status = status.value
             job.worker_id = None if status is JobStatus.queued else job.worker_id
             job.lease_expires_at = None
