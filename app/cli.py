@@ -241,6 +241,15 @@ def jobs_sweep() -> None:
     engine.dispose()
 
 
+def _register_simulate() -> None:
+    from app.sim_cli import simulate
+
+    app.command("simulate")(simulate)
+
+
+_register_simulate()
+
+
 def main() -> None:
     app()
 

@@ -1,0 +1,1 @@
+"""Road map: graph, segments, routing and collection planning (see ml/roadmap/planning.py)."""

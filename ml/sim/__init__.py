@@ -1,0 +1,1 @@
+"""The drive world: town, traffic, vehicle motion, camera rendering and phone GPS (issue 3)."""
