@@ -1,11 +1,12 @@
 """`make demo`: the pipeline so far on the embedded default, as a phone would drive it.
 
-Starts the server (SQLite, local blobs) on a real port, bootstraps a fleet and its keys, then
-uploads drives with tus in small chunks and prints what the server made of each. Real
-recordings from ../shared/data are used when present; otherwise drives are generated.
+Simulates phone drives in the drive world, starts the server (SQLite, local blobs, filesystem
+broker) on a real port with one job worker, bootstraps a fleet and its keys, uploads each
+drive with tus in small chunks, waits for the annotation jobs and prints what the server made
+of each drive beside the world's ground truth (the true video-GPS clock offset).
 """
 
-import math
+import json
 import os
 import shutil
 import subprocess
@@ -14,11 +15,10 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from datetime import UTC, datetime, timedelta
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-import gpxpy.gpx
 from rich.console import Console
 from rich.progress import Progress, TaskID
 from rich.table import Table
@@ -30,9 +30,11 @@ from app.db import make_engine, make_sessionmaker, session_scope
 from app.main import create_app
 from app.models import Role
 from app.server import serve_in_thread
-from ml.video import write_test_video
+from ml.sim.world import WorldConfig, simulate_world
 
 CHUNK_BYTES = 256 * 1024  # small on purpose: many PATCHes, as over a mobile link
+DEMO_DRIVES = 3
+DEMO_MINUTES = 1.5
 
 
 @dataclass
@@ -41,79 +43,30 @@ class DemoDrive:
     camera: dict[str, Any]
     started_at: datetime
     files: list[tuple[str, Path]] = field(default_factory=list)
+    true_offset_s: float | None = None
 
 
-def shared_data_dir() -> Path | None:
-    env = os.environ.get("NAVLOC_SHARED_DATA")
-    path = Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
-    return path if path.is_dir() else None
+def _simulated_drives(work: Path, console: Console) -> list[DemoDrive]:
+    """Phone drives from the drive world: what a phone uploads, with the truth kept apart."""
+    config = WorldConfig(drives=DEMO_DRIVES, minutes=DEMO_MINUTES, seed=0, plan_simulations=200)
+    with Progress(console=console) as progress:
+        task = progress.add_task("simulating drives (SUMO + camera)", total=None)
 
+        def on_progress(drive: int, done: int, total: int) -> None:
+            progress.update(task, completed=drive * total + done, total=config.drives * total)
 
-def _synthetic_gpx(path: Path, start: datetime, duration_s: int, seed: int) -> Path:
-    """A 1 Hz car track on a gentle curve near Helsinki (the drive world's town)."""
-    gpx = gpxpy.gpx.GPX()
-    segment = gpxpy.gpx.GPXTrackSegment()
-    gpx.tracks.append(gpxpy.gpx.GPXTrack())
-    gpx.tracks[0].segments.append(segment)
-    lat0, lon0 = 60.1699 + 0.001 * seed, 24.9384
-    for t in range(duration_s + 1):
-        heading_rad = 0.02 * t + seed
-        x_m = 10.0 * t * math.cos(heading_rad)
-        y_m = 10.0 * t * math.sin(heading_rad)
-        segment.points.append(
-            gpxpy.gpx.GPXTrackPoint(
-                latitude=lat0 + y_m / 111_320,
-                longitude=lon0 + x_m / (111_320 * math.cos(math.radians(lat0))),
-                time=start + timedelta(seconds=t),
-            )
-        )
-    path.write_text(gpx.to_xml(version="1.1"))
-    return path
-
-
-def _demo_drives(work: Path) -> list[DemoDrive]:
-    phone_camera = {
-        "fps": 30,
-        "width_px": 320,
-        "height_px": 180,
-        "hfov_deg": 65,
-        "mount_height_m": 1.3,
-    }
-    drives: list[DemoDrive] = []
-    shared = shared_data_dir()
-    if shared is not None:
-        gopro_camera = {
-            "fps": 29.97,
-            "width_px": 848,
-            "height_px": 480,
-            "hfov_deg": 118,
-            "mount_height_m": 1.3,
-        }
-        for name, start in (
-            ("gopro_hero7_walk", datetime(2019, 5, 6, 18, 15, 7, tzinfo=UTC)),
-            ("gopro_max_heromode_walk", datetime(2019, 11, 18, 23, 45, 14, tzinfo=UTC)),
-        ):
-            mp4 = shared / "gopro_gpmf_walk" / f"{name}.mp4"
-            if mp4.is_file():
-                drives.append(
-                    DemoDrive(name + " (GPS in GPMF)", gopro_camera, start, [("video", mp4)])
-                )
-        gpx = shared / "gps_traces_misc" / "gpxpy_around-visnjan-with-car.gpx"
-        if gpx.is_file():
-            start = datetime(2020, 12, 18, 6, 15, 50, tzinfo=UTC)
-            video = write_test_video(work / "visnjan.mp4", duration_s=4.0, seed=1)
-            drives.append(
-                DemoDrive(
-                    "Garmin GPX car drive", phone_camera, start, [("video", video), ("gps", gpx)]
-                )
-            )
-    for seed in range(2):
-        start = datetime(2026, 6, 1, 8 + seed, tzinfo=UTC)
-        video = write_test_video(work / f"generated_{seed}.mp4", duration_s=4.0, seed=seed)
-        gpx = _synthetic_gpx(work / f"generated_{seed}.gpx", start, 60, seed)
+        simulate_world(config, work, on_progress=on_progress)
+    drives = []
+    for folder in sorted((work / "uploads").iterdir()):
+        meta = json.loads((folder / "metadata.json").read_text())
+        truth = json.loads((work / "truth" / folder.name / "truth.json").read_text())
         drives.append(
             DemoDrive(
-                f"generated drive {seed}", phone_camera, start, [("video", video), ("gps", gpx)]
+                name=f"{folder.name} ({meta['gps_format']})",
+                camera=meta["camera"],
+                started_at=datetime.fromisoformat(meta["started_at"]),
+                files=[("video", folder / meta["video_file"]), ("gps", folder / meta["gps_file"])],
+                true_offset_s=float(truth["true_clock_offset_s"]),
             )
         )
     return drives
@@ -139,7 +92,7 @@ def run_demo(data_dir: Path, console: Console) -> None:
     settings = Settings(data_dir=data_dir, database_url="", storage_url="")
     migrate(settings)
     keys = _bootstrap_keys(settings)
-    drives = _demo_drives(work)
+    drives = _simulated_drives(work, console)
     console.print(f"[bold]navloc demo[/]: {len(drives)} drives, data in {data_dir}")
     results: list[tuple[DemoDrive, dict[str, Any]]] = []
     with (
@@ -218,7 +171,8 @@ def _print_annotations(
     console: Console, results: list[tuple[DemoDrive, dict[str, Any]]], data_dir: Path
 ) -> None:
     table = Table(title="automatic annotation (annotate.drive jobs)")
-    for column in ("drive", "state", "frames", "labelled / 7 s future", "clock offset", "plot"):
+    columns = ("drive", "state", "frames", "labelled / 7 s future", "clock offset", "true", "plot")
+    for column in columns:
         table.add_column(column)
     plots = data_dir / "plots"
     plots.mkdir(exist_ok=True)
@@ -247,6 +201,7 @@ def _print_annotations(
             str(ann.get("frames", "-")),
             f"{ann.get('frames_labelled', '-')} / {ann.get('frames_future_valid', '-')}",
             offset,
+            f"{drive.true_offset_s:+.2f} s" if drive.true_offset_s is not None else "-",
             plot,
         )
     console.print(table)

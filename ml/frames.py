@@ -32,6 +32,7 @@ import shutil
 import time
 import uuid
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Final
@@ -53,6 +54,7 @@ _META: Final = "meta.json"
 _INDEX: Final = "index.npz"
 _MOTION: Final = "motion.npz"
 _FINGERPRINT_BYTES: Final = 1 << 20
+_PROGRESS_FRAMES: Final = 300
 # A ring longer than the largest past offset by this much still holds the nearest frame.
 _RING_MARGIN_S: Final = 0.5
 
@@ -291,13 +293,22 @@ class _Pass:
         return entry.stored, entry.t_s - target_s
 
 
+ProgressCallback = Callable[[int, float], None]
+
+
 def extract_frames(
-    config: FramesConfig, video_path: str | os.PathLike[str], start_s: float, out_dir: Path
+    config: FramesConfig,
+    video_path: str | os.PathLike[str],
+    start_s: float,
+    out_dir: Path,
+    on_progress: ProgressCallback | None = None,
 ) -> Path:
     """Decode the video once into out_dir (see the module doc); skip when already done.
 
     start_s: the drive's start time (Unix s UTC) that pts 0 corresponds to; the stored times
     are on this (video) clock; `ml.sync` estimates the offset to the GPS clock.
+    on_progress(frames_decoded, pts_s) is called every _PROGRESS_FRAMES frames (for a job's
+    progress: divide pts_s by the probed duration).
     """
     video = Path(video_path)
     out_dir = Path(out_dir)
@@ -310,7 +321,7 @@ def extract_frames(
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        stats, motion = _decode(config, video, start_s, tmp)
+        stats, motion = _decode(config, video, start_s, tmp, on_progress)
         _write_meta(tmp, config, key, start_s, stats)
         motion.save(tmp / _MOTION)
         _replace_dir(tmp, out_dir)
@@ -321,7 +332,11 @@ def extract_frames(
 
 
 def _decode(
-    config: FramesConfig, video: Path, start_s: float, tmp: Path
+    config: FramesConfig,
+    video: Path,
+    start_s: float,
+    tmp: Path,
+    on_progress: ProgressCallback | None,
 ) -> tuple[DecodeStats, MotionSeries]:
     import av
 
@@ -341,6 +356,8 @@ def _decode(
                     continue
                 for frame in decoded:
                     state.add(frame)
+                    if on_progress is not None and state.frames % _PROGRESS_FRAMES == 0:
+                        on_progress(state.frames, state.last_pts_s)
             width, height, codec = stream.width, stream.height, stream.codec_context.name
     finally:
         state.close()

@@ -340,6 +340,9 @@ def estimate_offset(
     motion: MotionSeries, track: Track, config: SyncConfig = SyncConfig()
 ) -> SyncResult:
     """Clock offset between the video (motion, video clock) and the GPS track."""
+    offsets = np.round(np.arange(-config.search_s, config.search_s + 1e-9, config.step_s), 9)
+    if len(track) < config.min_pairs:
+        return _no_estimate(offsets, f"only {len(track)} GPS fixes")
     yaw_gps, speed_gps = _gps_signals(track, config)
     signals: list[tuple[str, float, _Samples, _Cumulative, float]] = []
     if len(motion) >= 3:
@@ -352,7 +355,6 @@ def estimate_offset(
             signals.append(
                 ("speed", config.speed_weight, speed_gps, speed_cum, config.speed_window_s)
             )
-    offsets = np.round(np.arange(-config.search_s, config.search_s + 1e-9, config.step_s), 9)
     if not signals:
         return _no_estimate(
             offsets, "no motion signal: the video shows neither turns nor speed changes"
@@ -428,7 +430,8 @@ def _jackknife_std_s(
             return math.inf
         peaks.append(float(local[int(np.nanargmax(vals))]))
     spread = np.asarray(peaks) - np.mean(peaks)
-    return float(math.sqrt((k - 1) / k * float(np.sum(spread**2))))
+    # The left-out peaks sit on a 0.01 s grid: never claim better than its quantisation.
+    return max(float(math.sqrt((k - 1) / k * float(np.sum(spread**2)))), 0.01 / math.sqrt(12))
 
 
 def _judge(
@@ -451,7 +454,7 @@ def _judge(
         reason = f"ambiguous: a second peak {second:.2f} is close to the best {peak:.2f}"
     elif not std_s <= config.max_offset_std_s:
         reason = f"uncertain: jackknife std {std_s:.2f} s > {config.max_offset_std_s} s"
-    elif "yaw" not in per and peak < config.min_speed_only_corr:
+    elif not math.isfinite(per.get("yaw", math.nan)) and peak < config.min_speed_only_corr:
         reason = f"speed alone (no turns) at correlation {peak:.2f} < {config.min_speed_only_corr}"
     return SyncResult(
         offset_s=best_s,

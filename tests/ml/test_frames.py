@@ -167,7 +167,10 @@ def test_variable_frame_rate_and_gap(tmp_path: Path) -> None:
 
 def test_idempotent_skip_and_rebuild_on_other_inputs(level_video: Path, tmp_path: Path) -> None:
     out = tmp_path / "f"
-    extract_frames(SMALL, level_video, START_S, out)
+    progress: list[tuple[int, float]] = []
+    extract_frames(SMALL, level_video, START_S, out, lambda n, t: progress.append((n, t)))
+    assert [n for n, _ in progress] == [300]
+    assert progress[0][1] == pytest.approx(299 / 30, abs=1e-3)
     meta = out / "meta.json"
     stamp = meta.stat().st_mtime_ns
     assert extract_frames(SMALL, level_video, START_S, out) == out
@@ -227,12 +230,15 @@ def test_config_validation() -> None:
         FramesConfig(shard_frames=0)
 
 
+# VmHWM, not ru_maxrss: Linux carries ru_maxrss across fork + exec, so a child would report
+# the (bigger) pytest parent's peak and the comparison would pass vacuously.
 _RSS_CHILD = """
-import resource, sys
+import sys
 from pathlib import Path
 from ml.frames import FramesConfig, extract_frames
 extract_frames(FramesConfig(), Path(sys.argv[1]), 0.0, Path(sys.argv[2]))
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+lines = Path("/proc/self/status").read_text().splitlines()
+print(next(int(line.split()[1]) for line in lines if line.startswith("VmHWM")) // 1024)
 """
 
 
@@ -247,6 +253,7 @@ def _peak_rss_mb(video: Path, out: Path) -> int:
     return int(done.stdout.split()[-1])
 
 
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
 def test_memory_is_bounded_by_the_pass_not_the_video(tmp_path: Path) -> None:
     short = write_test_video(tmp_path / "short.mp4", width_px=320, height_px=180, duration_s=4)
     long = write_test_video(tmp_path / "long.mp4", width_px=320, height_px=180, duration_s=36)
@@ -255,6 +262,8 @@ def test_memory_is_bounded_by_the_pass_not_the_video(tmp_path: Path) -> None:
     # 9x the frames (360 sampled RGB frames, 60 MB written) must not grow the process.
     stored_mb = sum(f.stat().st_size for f in (tmp_path / "fl").rglob("*.u8")) / 1e6
     assert stored_mb > 60
+    print("peak RSS MB short/long:", rss_short, rss_long)
+    assert 50 < rss_short < 400, rss_short  # a real figure, not an inherited one
     assert rss_long - rss_short < 25, (rss_short, rss_long)
 
 

@@ -117,6 +117,18 @@ def test_no_motion_signal_gives_low_confidence(tmp_path: Path, kind: str) -> Non
     np.testing.assert_array_equal(apply_offset(series.t_s, result), series.t_s)
 
 
+def test_too_short_a_track_is_flagged(curvy: tuple[SyntheticMotion, MotionSeries]) -> None:
+    motion, series = curvy
+    track = synthetic_track(motion, START_S, 0.0, seed=0)
+    t = track
+    short = Track(
+        t.t_s[:5], t.lat_deg[:5], t.lon_deg[:5], t.alt_m[:5], t.speed_mps[:5],
+        t.bearing_deg[:5], t.accuracy_m[:5], "csv",
+    )  # fmt: skip
+    result = estimate_offset(series, short)
+    assert not result.confident and "GPS fixes" in result.reason
+
+
 def test_configs_validate() -> None:
     with pytest.raises(ValueError):
         SyncConfig(step_s=0.1)
