@@ -33,7 +33,6 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
-from sqlalchemy import create_engine, make_url, text  # noqa: E402
 
 from app.auth import get_or_create_fleet  # noqa: E402
 from app.cli import migrate  # noqa: E402
@@ -50,6 +49,7 @@ from tests.jobs_helpers import (  # noqa: E402
     make_worker,
     wait_for,
 )
+from tests.pg import create_pg_database, drop_pg_database  # noqa: E402
 
 TARGET = 1.2
 
@@ -57,20 +57,7 @@ TARGET = 1.2
 def new_database(server_url: str | None, data_dir: Path) -> tuple[str, str | None]:
     if not server_url:
         return f"sqlite:///{(data_dir / 'navloc.db').resolve()}", None
-    url = make_url(server_url)
-    name = f"navloc_bench_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    return url.set(database=name).render_as_string(hide_password=False), name
-
-
-def drop_database(server_url: str, name: str) -> None:
-    admin = create_engine(make_url(server_url), isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    return create_pg_database(server_url, prefix="navloc_bench")
 
 
 class Bench:
@@ -106,7 +93,7 @@ class Bench:
     def close(self) -> None:
         self.jobs.close()
         if self.server_url and self.db_name:
-            drop_database(self.server_url, self.db_name)
+            drop_pg_database(self.server_url, self.db_name)
 
     def waiting_messages(self) -> int:
         """Messages still in the broker (all jobs are done: each one is a stale duplicate)."""

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import httpx
 import pytest
-from sqlalchemy import create_engine, make_url, text
 from sqlalchemy.orm import Session
 
 from app.auth import create_key, get_or_create_fleet
@@ -20,26 +19,9 @@ from app.db import make_engine, make_sessionmaker, session_scope
 from app.main import create_app
 from app.models import Role
 from app.server import serve_in_thread
+from tests.pg import create_pg_database, drop_pg_database
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def _create_pg_database(server_url: str) -> tuple[str, str]:
-    """A throwaway database on the test server, so runs never collide."""
-    url = make_url(server_url)
-    name = f"navloc_test_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    return url.set(database=name).render_as_string(hide_password=False), name
-
-
-def _drop_pg_database(server_url: str, name: str) -> None:
-    admin = create_engine(make_url(server_url), isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
 
 
 @pytest.fixture(scope="session")
@@ -50,7 +32,7 @@ def database_factory(tmp_path_factory: pytest.TempPathFactory) -> Iterator[objec
 
     def new() -> str:
         if server_url:
-            url, name = _create_pg_database(server_url)
+            url, name = create_pg_database(server_url)
             made.append(name)
             return url
         path = tmp_path_factory.mktemp("db") / "navloc.db"
@@ -59,7 +41,7 @@ def database_factory(tmp_path_factory: pytest.TempPathFactory) -> Iterator[objec
     yield new
     for name in made:
         assert server_url is not None
-        _drop_pg_database(server_url, name)
+        drop_pg_database(server_url, name)
 
 
 def make_settings(data_dir: Path, database_url: str, **overrides: object) -> Settings:

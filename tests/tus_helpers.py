@@ -2,10 +2,27 @@
 
 import base64
 import hashlib
+from typing import Any
 
 import httpx
 
 TUS = {"Tus-Resumable": "1.0.0"}
+PROBLEM_CT = "application/problem+json"
+_MISSING = object()
+
+
+def assert_problem(
+    resp: httpx.Response, status: int, code: str, field: object = _MISSING
+) -> dict[str, Any]:
+    """An RFC 9457 problem with this status and code (and field, when given)."""
+    assert resp.status_code == status, resp.text
+    assert resp.headers["content-type"].startswith(PROBLEM_CT), resp.headers
+    body: dict[str, Any] = resp.json()
+    assert body["status"] == status
+    assert body["code"] == code, body
+    if field is not _MISSING:
+        assert body.get("field") == field, body
+    return body
 
 
 def metadata(**values: str) -> str:

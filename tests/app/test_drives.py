@@ -18,11 +18,10 @@ from app.storage import blob_key
 from app.tus import partial_paths
 from ml.video import write_test_video
 from tests.conftest import CAMERA, FleetKeys, drive_body
+from tests.tus_helpers import assert_problem
 
-PROBLEM_CT = "application/problem+json"
 TUS = {"Tus-Resumable": "1.0.0"}
 OFFSET_CT = "application/offset+octet-stream"
-_MISSING = object()
 
 
 # --------------------------------------------------------------------------- helpers
@@ -53,19 +52,6 @@ def unique_gpx(points: int = 15) -> bytes:
         '<gpx version="1.1" creator="navloc-tests" xmlns="http://www.topografix.com/GPX/1/1">'
         "<trk><trkseg>\n" + "\n".join(rows) + "\n</trkseg></trk></gpx>\n"
     ).encode()
-
-
-def assert_problem(
-    resp: httpx.Response, status: int, code: str, field: object = _MISSING
-) -> dict[str, Any]:
-    assert resp.status_code == status, resp.text
-    assert resp.headers["content-type"].startswith(PROBLEM_CT), resp.headers
-    body: dict[str, Any] = resp.json()
-    assert body["status"] == status
-    assert body["code"] == code, body
-    if field is not _MISSING:
-        assert body.get("field") == field, body
-    return body
 
 
 def storage_path(settings: Settings, sha256: str) -> Path:

@@ -22,7 +22,7 @@ from app.config import Settings
 from app.db import session_scope
 from app.jobs import JobQueue, JobSpec, make_celery
 from app.models import Job
-from tests.conftest import FleetKeys, _create_pg_database, _drop_pg_database, new_fleet
+from tests.conftest import FleetKeys, new_fleet
 from tests.jobs_helpers import (
     FINISHED,
     Jobs,
@@ -34,6 +34,7 @@ from tests.jobs_helpers import (
     make_worker,
     wait_for,
 )
+from tests.pg import create_pg_database, drop_pg_database
 
 pytestmark = pytest.mark.slow
 
@@ -210,9 +211,9 @@ def _postgres_or_skip() -> None:
 @pytest.fixture
 def postgres_url() -> Iterator[str]:
     _postgres_or_skip()
-    url, name = _create_pg_database(PG_SERVER)
+    url, name = create_pg_database(PG_SERVER)
     yield url
-    _drop_pg_database(PG_SERVER, name)
+    drop_pg_database(PG_SERVER, name)
 
 
 S3_WIRED = "s3_endpoint_url" in Settings.model_fields

@@ -30,12 +30,11 @@ from app.storage import blob_key
 from app.tus import WRITE_BUFFER_BYTES, partial_paths
 from ml.video import write_test_video
 from tests.conftest import FleetKeys, drive_body, make_settings, new_fleet
+from tests.tus_helpers import assert_problem
 
 TUS_VERSION = "1.0.0"
 OFFSET_CT = "application/offset+octet-stream"
-PROBLEM_CT = "application/problem+json"
 GIB = 1024**3
-_MISSING = object()
 
 
 # --------------------------------------------------------------------------- helpers
@@ -74,19 +73,6 @@ def gpx_bytes(points: int = 12, *, start: datetime | None = None, lat0: float = 
         '<gpx version="1.1" creator="navloc-tests" xmlns="http://www.topografix.com/GPX/1/1">'
         "<trk><name>test drive</name><trkseg>\n" + "\n".join(rows) + "\n</trkseg></trk></gpx>\n"
     ).encode()
-
-
-def assert_problem(
-    resp: httpx.Response, status: int, code: str, field: object = _MISSING
-) -> dict[str, Any]:
-    assert resp.status_code == status, resp.text
-    assert resp.headers["content-type"].startswith(PROBLEM_CT), resp.headers
-    body: dict[str, Any] = resp.json()
-    assert body["status"] == status
-    assert body["code"] == code, body
-    if field is not _MISSING:
-        assert body.get("field") == field, body
-    return body
 
 
 def wait_until(predicate: Callable[[], bool], what: str, limit_s: float = 30.0) -> None:
