@@ -179,7 +179,8 @@ def _api_get(url: str, key: str, path: str, **params: str) -> dict[str, Any]:
     )
     if resp.status_code >= 400:
         body = resp.json()
-        raise typer.BadParameter(f"{body.get('detail')} {body.get('fix', '')}")
+        console.print(f"[red]{resp.status_code}: {body.get('detail')}[/] {body.get('fix', '')}")
+        raise typer.Exit(1)
     result: dict[str, Any] = resp.json()
     return result
 
