@@ -216,17 +216,12 @@ def postgres_url() -> Iterator[str]:
     drop_pg_database(PG_SERVER, name)
 
 
-S3_WIRED = "s3_endpoint_url" in Settings.model_fields
-
-
 @pytest.fixture(params=["file", "s3"])
 def shared_storage(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[str, dict]]:
     """(NAVLOC_STORAGE_URL, extra env) for a store every worker shares."""
     if request.param == "file":
         yield (tmp_path / "shared-blobs").resolve().as_uri(), {}
         return
-    if not S3_WIRED:
-        pytest.skip("make_storage/Settings have no s3:// support yet (NAVLOC_S3_ENDPOINT_URL)")
     import boto3
     from moto.server import ThreadedMotoServer
 
