@@ -1,0 +1,159 @@
+"""Map nodes (intersections) and segment identities, paper § Analytical Map Representation.
+
+The paper's map-building input is "the geolocation of the nodes centers and their radius". A
+node here is that disc in the local frame (x east, y north, metres). Discs that overlap are
+merged into one node first: two SUMO junctions 0.7 m apart are one intersection to a driver,
+and a "road" between overlapping discs would have no samples to fit.
+
+Segment identities (paper: "Each directed edge of the graph represents a segment. Nodes include
+multiple segments, each defined by a distinct combination of the two connected pair edges"):
+
+- a road segment ``RoadId`` runs from leaving one disc to entering the next;
+- a turn segment ``TurnId`` lies inside a disc, from the in-road's end to the out-road's start.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class Intersection:
+    """A node: disc of radius_m around (x_m, y_m) in the local frame."""
+
+    node_id: str
+    x_m: float
+    y_m: float
+    radius_m: float
+
+    def __post_init__(self) -> None:
+        if not self.node_id:
+            raise ValueError("Intersection.node_id must be non-empty")
+        if not (math.isfinite(self.x_m) and math.isfinite(self.y_m)):
+            raise ValueError(f"Intersection {self.node_id}: centre must be finite")
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0):
+            raise ValueError(f"Intersection {self.node_id}: radius_m must be > 0")
+
+
+@dataclass(frozen=True, order=True)
+class RoadId:
+    """Directed road from_node -> to_node; ``variant`` tells parallel roads of one pair apart."""
+
+    from_node: str
+    to_node: str
+    variant: int = 0
+
+    def __str__(self) -> str:
+        suffix = f"#{self.variant}" if self.variant else ""
+        return f"{self.from_node}>{self.to_node}{suffix}"
+
+
+@dataclass(frozen=True, order=True)
+class TurnId:
+    """Turn at a node: arriving on in_road, leaving on out_road (in_road.to_node == node)."""
+
+    in_road: RoadId
+    out_road: RoadId
+
+    @property
+    def node(self) -> str:
+        return self.in_road.to_node
+
+    def __str__(self) -> str:
+        return f"{self.in_road}|{self.out_road}"
+
+
+SegmentId = RoadId | TurnId
+
+
+def merge_intersections(nodes: list[Intersection]) -> list[Intersection]:
+    """Merge overlapping discs (transitively) into one enclosing disc, id = smallest member id.
+
+    Deterministic: the result is sorted by node id whatever the input order.
+    """
+    ordered = sorted(nodes, key=lambda n: n.node_id)
+    if len({n.node_id for n in ordered}) != len(ordered):
+        raise ValueError("intersection node ids must be unique")
+    parent = list(range(len(ordered)))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, a in enumerate(ordered):
+        for j in range(i + 1, len(ordered)):
+            b = ordered[j]
+            if math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) < a.radius_m + b.radius_m:
+                parent[find(j)] = find(i)
+    groups: dict[int, list[Intersection]] = {}
+    for i, n in enumerate(ordered):
+        groups.setdefault(find(i), []).append(n)
+    merged = [_enclose(g) for g in groups.values()]
+    return sorted(merged, key=lambda n: n.node_id)
+
+
+def _enclose(group: list[Intersection]) -> Intersection:
+    if len(group) == 1:
+        return group[0]
+    cx = float(np.mean([n.x_m for n in group]))
+    cy = float(np.mean([n.y_m for n in group]))
+    # Not the minimal enclosing circle, but it contains every member disc, which is what
+    # the segmentation needs (a sample inside any member is inside the node).
+    r = max(math.hypot(n.x_m - cx, n.y_m - cy) + n.radius_m for n in group)
+    return Intersection(group[0].node_id, cx, cy, r)
+
+
+@dataclass(frozen=True, eq=False)
+class NodeIndex:
+    """Vectorised point-in-node lookup over merged, non-overlapping discs."""
+
+    nodes: tuple[Intersection, ...]
+
+    def __post_init__(self) -> None:
+        if not self.nodes:
+            raise ValueError("NodeIndex needs at least one node")
+
+    @classmethod
+    def build(cls, nodes: list[Intersection]) -> NodeIndex:
+        return cls(tuple(merge_intersections(nodes)))
+
+    @property
+    def centres_m(self) -> FloatArray:
+        return np.array([[n.x_m, n.y_m] for n in self.nodes], dtype=np.float64)
+
+    @property
+    def radii_m(self) -> FloatArray:
+        return np.array([n.radius_m for n in self.nodes], dtype=np.float64)
+
+    def ids(self) -> list[str]:
+        return [n.node_id for n in self.nodes]
+
+    def by_id(self, node_id: str) -> Intersection:
+        for n in self.nodes:
+            if n.node_id == node_id:
+                return n
+        raise KeyError(node_id)
+
+    def signed_depth_m(self, xy_m: FloatArray) -> tuple[IntArray, FloatArray]:
+        """(N, 2) points -> nearest-boundary node index (N,) and distance beyond its rim (N,).
+
+        The second value is |p - c| - r of the node whose rim is closest: < 0 inside.
+        """
+        p = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        d = np.linalg.norm(p[:, None, :] - self.centres_m[None, :, :], axis=2) - self.radii_m
+        k = np.argmin(d, axis=1)
+        return k.astype(np.int64), d[np.arange(p.shape[0]), k]
+
+    def membership(self, xy_m: FloatArray) -> IntArray:
+        """(N, 2) points -> index of the node containing each, -1 outside every node."""
+        k, depth = self.signed_depth_m(xy_m)
+        return np.where(depth < 0, k, -1).astype(np.int64)

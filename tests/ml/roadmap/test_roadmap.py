@@ -1,0 +1,194 @@
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from ml.geo import LocalFrame
+from ml.roadmap.export import centreline_geojson, centreline_lines_m
+from ml.roadmap.graph import Intersection, NodeIndex, RoadId, TurnId, merge_intersections
+from ml.roadmap.project import MapProjector, ProjectConfig
+from ml.roadmap.routing import NoRouteError, RouteConfig, plan_route, routing_graph
+from ml.roadmap.segments import (
+    MapBuildConfig,
+    RoadMap,
+    bucket_tracks,
+    fit_initial,
+    join_stats,
+    pin_joins,
+    refit_with_neighbours,
+)
+from tests.ml.roadmap.crossroads import LANE_M, nodes
+
+W_C, C_E, C_N = RoadId("W", "C"), RoadId("C", "E"), RoadId("C", "N")
+
+
+# --------------------------------------------------------------------------- nodes
+
+
+def test_merge_overlapping_discs_is_transitive_and_order_free() -> None:
+    discs = [
+        Intersection("b", 0.0, 0.0, 5.0),
+        Intersection("a", 8.0, 0.0, 5.0),
+        Intersection("c", 16.0, 0.0, 5.0),
+        Intersection("z", 100.0, 0.0, 5.0),
+    ]
+    merged = merge_intersections(discs)
+    assert [n.node_id for n in merged] == ["a", "z"]
+    assert merged == merge_intersections(discs[::-1])
+    big = merged[0]
+    for d in discs[:3]:  # the merged disc contains every member disc
+        assert math.hypot(d.x_m - big.x_m, d.y_m - big.y_m) + d.radius_m <= big.radius_m + 1e-9
+
+
+@pytest.mark.parametrize("bad", [("", 0, 0, 5), ("n", math.nan, 0, 5), ("n", 0, 0, 0)])
+def test_intersection_validates(bad: tuple[str, float, float, float]) -> None:
+    with pytest.raises(ValueError):
+        Intersection(*bad)
+
+
+def test_node_membership() -> None:
+    idx = NodeIndex.build(nodes())
+    member = idx.membership(np.array([[0.0, 0.0], [50.0, 0.0], [199.0, 0.0]]))
+    assert [idx.ids()[k] if k >= 0 else None for k in member] == ["C", None, "E"]
+
+
+# --------------------------------------------------------------------------- buckets
+
+
+def test_buckets_hold_paper_segments(tracks: list[np.ndarray], config: MapBuildConfig) -> None:
+    b = bucket_tracks(tracks, NodeIndex.build(nodes()), config)
+    assert b.sequences[0] == [W_C, TurnId(W_C, C_E), C_E]
+    assert TurnId(RoadId("E", "C"), RoadId("C", "E")) in b.by_segment  # the U-turn
+    for t in b.by_segment[W_C]:
+        assert t.d_m[0] == 0.0 and np.all(np.diff(t.d_m) > 0)
+        # Starts on the rim of W, ends on the rim of C.
+        assert np.hypot(*(t.xy_m[0] - [-200.0, 0.0])) == pytest.approx(10.0, abs=0.05)
+        assert np.hypot(*t.xy_m[-1]) == pytest.approx(12.0, abs=0.05)
+    # Partial pieces (before the first rim, after the last) are dropped: 3 per track.
+    assert all(len(s) == 3 for s in b.sequences)
+
+
+# --------------------------------------------------------------------------- fits
+
+
+def test_fit_follows_the_lane_with_modest_degree(road_map: RoadMap) -> None:
+    seg = road_map.segments[W_C]
+    d, xy = road_map.samples(W_C)
+    assert np.allclose(np.diff(d), d[1] - d[0]) and d[1] - d[0] <= 1.0
+    # Right lane of an eastbound road: y = -LANE_M.
+    assert np.max(np.abs(xy[:, 1] + LANE_M)) < 0.3
+    assert seg.degree < seg.n_samples / 5
+    turn = road_map.segments[TurnId(W_C, C_E)]
+    assert turn.degree < seg.degree  # shorter segment, lower degree
+
+
+def test_refit_closes_joins_and_pinning_makes_them_exact(
+    tracks: list[np.ndarray], config: MapBuildConfig
+) -> None:
+    b = bucket_tracks(tracks, NodeIndex.build(nodes()), config)
+    initial = fit_initial(b, config)
+    refit = refit_with_neighbours(initial, config)
+    pinned = pin_joins(refit, config)
+    s0, s1, s2 = join_stats(initial), join_stats(refit), join_stats(pinned)
+    assert s0.n_joins == s1.n_joins == s2.n_joins > 0
+    assert s1.mean_gap_m < s0.mean_gap_m
+    assert s2.max_gap_m < 1e-6 and s2.max_kink_deg < 1.0
+
+
+def test_build_is_deterministic(tracks: list[np.ndarray], config: MapBuildConfig) -> None:
+    from ml.roadmap.segments import build_map
+
+    a = build_map(tracks, NodeIndex.build(nodes()), config)
+    b = build_map(tracks, NodeIndex.build(nodes()), config)
+    assert list(a.segments) == list(b.segments)
+    assert all(np.array_equal(a.segments[k].poly.coef, b.segments[k].poly.coef) for k in a.segments)
+
+
+@pytest.mark.parametrize(
+    "kw", [{"metres_per_degree": 0}, {"min_degree": 0}, {"min_degree": 2}, {"delta_m": -1}]
+)
+def test_build_config_validates(kw: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        MapBuildConfig(**kw)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- projection
+
+
+def test_projection_arc_lateral_and_heading(road_map: RoadMap) -> None:
+    proj = MapProjector.build(road_map)
+    east, west = 0.0, math.pi
+    # Lanes at y = -1.5 (eastbound) and +1.5 (westbound): y = -3 is right of the eastbound
+    # lane, y = 0 left of the westbound one (facing west, south is on the left).
+    pts = np.array([[-100.0, -3.0], [-100.0, 0.0], [-100.0, 500.0]])
+    res = proj.project(pts, np.array([east, west, east]))
+    assert proj.seg_ids[res.segment[0]] == W_C
+    assert proj.seg_ids[res.segment[1]] == RoadId("C", "W")
+    assert res.lateral_m[0] == pytest.approx(-LANE_M, abs=0.3)  # left of travel > 0
+    assert res.lateral_m[1] == pytest.approx(LANE_M, abs=0.3)
+    assert res.arc_m[0] == pytest.approx(100.0 - 10.0, abs=0.5)  # from W's rim
+    assert not res.valid[2] and res.segment[2] == -1
+    assert ProjectConfig().max_dist_m < 500.0
+
+
+def test_projection_is_vectorised_and_matches_single_calls(road_map: RoadMap) -> None:
+    proj = MapProjector.build(road_map)
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-150, 150, (200, 2)) * np.array([1.0, 0.02])
+    heading = np.zeros(200)
+    many = proj.project(pts, heading)
+    one = [proj.project(p[None], h[None]) for p, h in zip(pts[:5], heading[:5], strict=True)]
+    assert np.allclose([o.arc_m[0] for o in one], many.arc_m[:5])
+
+
+# --------------------------------------------------------------------------- routing
+
+
+@pytest.mark.parametrize(("dest", "maneuver"), [("N", "left"), ("S", "right"), ("E", "straight")])
+def test_route_instructions(road_map: RoadMap, dest: str, maneuver: str) -> None:
+    proj = MapProjector.build(road_map)
+    route = plan_route(road_map, proj, (-100.0, -LANE_M), 0.0, dest)
+    assert route.segments[0] == W_C and route.segments[-1] == RoadId("C", dest)
+    assert [i.maneuver for i in route.instructions] == [maneuver]
+    assert route.instructions[0].node_id == "C"
+    # Distance to the turn: from x = -100 to C's rim at x = -12.
+    assert route.instructions[0].dist_m == pytest.approx(88.0, abs=1.0)
+    assert route.length_m > route.instructions[0].dist_m
+    assert np.all(np.hypot(*np.diff(route.geometry_m, axis=0).T) < 1.5)  # continuous
+
+
+def test_u_turn_and_unreachable(road_map: RoadMap) -> None:
+    proj = MapProjector.build(road_map)
+    route = plan_route(road_map, proj, (100.0, LANE_M), math.pi, "E")
+    assert [i.maneuver for i in route.instructions] == ["u-turn"]
+    with pytest.raises(NoRouteError):
+        plan_route(road_map, proj, (0.0, 900.0), 0.0, "E")
+    with pytest.raises(NoRouteError):  # not a node of the map
+        plan_route(road_map, proj, (-100.0, -LANE_M), 0.0, "X")
+    assert routing_graph(road_map).number_of_nodes() == len(road_map.segments)
+    with pytest.raises(ValueError):
+        RouteConfig(straight_max_rad=2.0, uturn_min_rad=1.0)
+
+
+# --------------------------------------------------------------------------- export
+
+
+def test_centreline_export_one_line_per_road_and_connected(road_map: RoadMap) -> None:
+    lines = centreline_lines_m(road_map)
+    roads = {frozenset((r.from_node, r.to_node)) for r in road_map.roads()}
+    assert len(lines) == len(roads) == 4
+    we = next(line for members, line in lines if {m.from_node for m in members} == {"W", "C"})
+    # Both directions averaged: on the road axis, not on a lane.
+    assert np.max(np.abs(we[1:-1, 1])) < 0.3
+    hubs = [tuple(np.round(line[0], 6)) for _, line in lines] + [
+        tuple(np.round(line[-1], 6)) for _, line in lines
+    ]
+    assert max(hubs.count(h) for h in hubs) == 4  # all four roads share C's hub vertex
+    doc = centreline_geojson(road_map, LocalFrame(60.17, 24.94))
+    json.dumps(doc)
+    assert {f["geometry"]["type"] for f in doc["features"]} == {"LineString"}
+    lon, lat = doc["features"][0]["geometry"]["coordinates"][0]
+    assert 24.9 < lon < 25.0 and 60.1 < lat < 60.2
