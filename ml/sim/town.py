@@ -298,16 +298,39 @@ def town_stats(town: Town) -> dict[str, float | int]:
     }
 
 
+# Two directed roads between the same nodes are one physical road when their lines lie this
+# close on average (opposite lanes are a few metres apart; parallel streets are tens).
+_SAME_ROAD_M = 12.0
+_RESAMPLE_POINTS = 64
+
+
+def _resample(line: FloatArray, n: int = _RESAMPLE_POINTS) -> FloatArray:
+    seg = np.hypot(*np.diff(line, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(q, s, line[:, 0]), np.interp(q, s, line[:, 1])], axis=1)
+
+
 def centreline_roads(town: Town) -> list[FloatArray]:
-    """One polyline per physical road (DESIGN.md domain note): a two-way road once."""
-    seen: set[frozenset[str]] = set()
-    lines: list[FloatArray] = []
+    """One polyline per physical road (DESIGN.md domain note): a two-way road once, on the
+    middle of its two directions, and every line ending at its junctions' centres, so the
+    lines of a network meet at shared points like a real road graph."""
+    groups: list[tuple[tuple[str, str], list[FloatArray]]] = []
     for road in town.roads:
-        key = frozenset((road.from_node, road.to_node))
-        if key in seen:
-            continue
-        seen.add(key)
-        lines.append(road.shape_m)
+        a, b = sorted((road.from_node, road.to_node))
+        line = road.shape_m if road.from_node == a else road.shape_m[::-1]
+        line = _resample(line)
+        for key, members in groups:
+            if key == (a, b) and np.mean(np.hypot(*(members[0] - line).T)) < _SAME_ROAD_M:
+                members.append(line)
+                break
+        else:
+            groups.append(((a, b), [line]))
+    lines: list[FloatArray] = []
+    for (a, b), members in groups:
+        middle = np.mean(members, axis=0)
+        ends = np.array([town.junctions_m[a]]), np.array([town.junctions_m[b]])
+        lines.append(np.concatenate([ends[0], middle, ends[1]]))
     return lines
 
 
