@@ -859,9 +859,20 @@ def _test_encoder(codec: str) -> str:
     return encoder
 
 
+# Byte-identical MP4s run to run need one x264 thread and no macroblock tree: with mbtree on,
+# this x264 build gave two different bitstreams for the same frames in the same process
+# (measured: 2 variants in 5 encodes at 320x180; 1 in 10 with mbtree=0). One thread still
+# encodes 320x180 at several hundred fps.
+DETERMINISTIC_X264_OPTIONS: Final = {
+    "preset": "veryfast",
+    "threads": "1",
+    "x264-params": "threads=1:lookahead-threads=1:sliced-threads=0:mbtree=0",
+}
+
+
 def _test_encoder_options(codec: str) -> dict[str, str]:
     if codec == "h264":
-        return {"preset": "veryfast"}
+        return dict(DETERMINISTIC_X264_OPTIONS)
     if codec == "hevc":
         return {"preset": "veryfast", "x265-params": "log-level=error"}
     return {}

@@ -39,21 +39,13 @@ from ml.sim.traffic import (
     VehiclesNow,
     run_traffic,
 )
+from ml.video import DETERMINISTIC_X264_OPTIONS
 
 FloatArray = npt.NDArray[np.float64]
 HELSINKI_SUMMER = timezone(timedelta(hours=3))
 # Occluder test (issue 3 "truck directly ahead"): a truck or bus this close in the ego lane.
 AHEAD_MAX_M = 15.0
 AHEAD_HALF_WIDTH_M = 2.0
-# Byte-identical MP4s run to run (issue 3 determinism) need one x264 thread and no macroblock
-# tree: with mbtree on, this x264 build gave two different bitstreams for the same frames in
-# the same process (measured: 2 variants in 5 encodes at 320x180; 1 in 10 with mbtree=0).
-# One thread still encodes 320x180 at several hundred fps.
-_X264_OPTIONS = {
-    "preset": "veryfast",
-    "threads": "1",
-    "x264-params": "threads=1:lookahead-threads=1:sliced-threads=0:mbtree=0",
-}
 
 
 @dataclass(frozen=True)
@@ -164,7 +156,7 @@ class _Encoder:
                 "%Y-%m-%dT%H:%M:%S.000000Z"
             )
             stream = container.add_stream(
-                "libx264", rate=rate, options=_X264_OPTIONS | {"crf": str(crf)}
+                "libx264", rate=rate, options=DETERMINISTIC_X264_OPTIONS | {"crf": str(crf)}
             )
             stream.width, stream.height, stream.pix_fmt = cam.width_px, cam.height_px, "yuv420p"
             # One keyframe per second, like phones.
