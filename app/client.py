@@ -1,19 +1,12 @@
 """A phone's side of the upload, for the CLI, the demo and the benchmark: REST + tuspy."""
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
 import httpx
 from tusclient.client import TusClient
 
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        while chunk := f.read(1 << 20):
-            digest.update(chunk)
-    return digest.hexdigest()
+from app.storage import sha256_file
 
 
 def create_drive(base_url: str, key: str, body: dict[str, Any]) -> dict[str, Any]:
@@ -49,7 +42,7 @@ def upload_file(
             "drive_id": drive_id,
             "kind": kind,
             "filename": path.name,
-            "sha256": file_sha256(path),
+            "sha256": sha256_file(path),
         },
         upload_checksum=checksum,
     )

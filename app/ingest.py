@@ -30,14 +30,6 @@ GPS_MEDIA_TYPES = {
 TRACK_MEDIA_TYPE = "text/csv; navloc=track"
 
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        while chunk := f.read(1 << 20):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def video_limits(settings: Settings) -> VideoLimits:
     return VideoLimits(
         max_width_px=settings.video_max_width_px,

@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.config import Settings
 from app.db import on_commit, session_scope
 from app.models import Job, JobArtifact, JobStatus, utcnow
-from app.storage import Storage
+from app.storage import Storage, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -358,13 +358,10 @@ class JobContext:
     def write_artifact_file(self, name: str, path: Path) -> str:
         """Like write_artifact, for a file too large to hold in memory."""
         key = f"jobs/{self.job_id}/{name}"
-        digest = hashlib.sha256()
-        with path.open("rb") as f:
-            while chunk := f.read(1 << 20):
-                digest.update(chunk)
+        sha = sha256_file(path)
         self.storage.put_file(key, path)
         self.artifacts = [a for a in self.artifacts if a[0] != name]
-        self.artifacts.append((name, key, digest.hexdigest(), path.stat().st_size))
+        self.artifacts.append((name, key, sha, path.stat().st_size))
         return key
 
     def take_log(self) -> list[str]:

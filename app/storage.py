@@ -1,5 +1,6 @@
 """Blob storage behind one small protocol: the local filesystem (default) or S3-compatible."""
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -25,6 +26,15 @@ class Storage(Protocol):
     def open_read(self, key: str) -> BinaryIO: ...
     def exists(self, key: str) -> bool: ...
     def delete(self, key: str) -> None: ...
+
+
+def sha256_file(path: Path) -> str:
+    """Hex SHA-256 of a file, read in 1 MiB pieces (never the whole file in memory)."""
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def blob_key(sha256_hex: str) -> str:

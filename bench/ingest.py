@@ -21,7 +21,6 @@ their ratio to the baseline, and the server's peak RSS growth over its RSS befor
 
 import argparse
 import base64
-import hashlib
 import os
 import shutil
 import socket
@@ -43,6 +42,7 @@ from app.cli import migrate
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker, session_scope
 from app.models import Role
+from app.storage import sha256_file
 from ml.video import write_test_video
 
 MIB = 1 << 20
@@ -136,14 +136,6 @@ def write_padded_mp4(path: Path, size_bytes: int) -> Path:
         out.flush()
         os.fsync(out.fileno())  # no writeback of this file left to slow the timed runs
     return path
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        while chunk := f.read(4 * MIB):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def read_range(path: Path, start: int, length: int) -> Iterator[bytes]:
@@ -378,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"writing a {args.size_mib} MiB MP4 in {work} ...", flush=True)
         video = write_padded_mp4(work / "drive.mp4", size)
         t0 = time.perf_counter()
-        sha256 = file_sha256(video)
+        sha256 = sha256_file(video)
         client_hash_s = time.perf_counter() - t0
 
         settings = Settings(data_dir=work / "var", database_url="", storage_url="")

@@ -16,11 +16,11 @@ from app.db import session_scope
 from app.deps import DeviceAuth, SessionDep, SessionFactoryDep, SettingsDep, StorageDep
 from app.drives import get_drive, upload_read
 from app.errors import Problem
-from app.ingest import finalize_upload, sha256_file
+from app.ingest import finalize_upload
 from app.jobs import JobQueue
 from app.models import FileKind, Upload, UploadState, utcnow
 from app.schemas import UploadRead
-from app.storage import Storage
+from app.storage import Storage, sha256_file
 from app.tus import (
     CHECKSUM_ALGORITHMS,
     OFFSET_CONTENT_TYPE,

@@ -8,7 +8,6 @@ makes a new tuspy Uploader from the stored upload URL (tuspy HEADs for the offse
 
 import contextlib
 import gc
-import hashlib
 import random
 import socket
 import struct
@@ -27,7 +26,7 @@ from tusclient.exceptions import TusCommunicationError, TusUploadFailed
 from tusclient.uploader.uploader import Uploader
 
 from app.config import Settings
-from app.storage import blob_key
+from app.storage import blob_key, sha256_file
 from app.tus import partial_paths
 from ml.video import probe_video, write_test_video
 from tests.conftest import FleetKeys, drive_body
@@ -216,14 +215,6 @@ def write_padded_mp4(path: Path, *, padding_bytes: int, seed: int) -> Path:
     return path
 
 
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        while chunk := f.read(4 * MIB):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def same_bytes(a: Path, b: Path) -> bool:
     if a.stat().st_size != b.stat().st_size:
         return False
@@ -313,7 +304,7 @@ def test_large_upload_survives_cut_connections(
     size = video.stat().st_size
     assert size >= 200_000_000
     assert probe_video(video).codec == "h264"  # still a valid MP4 after the padding
-    sha256 = file_sha256(video)
+    sha256 = sha256_file(video)
 
     resp = http.post("/v1/drives", json=drive_body(), headers=fleet.headers("device"))
     assert resp.status_code == 201, resp.text
