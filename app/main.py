@@ -2,6 +2,7 @@
 
 import asyncio
 import contextlib
+import gc
 import logging
 from collections.abc import AsyncIterator, Iterator, Sequence
 from contextlib import asynccontextmanager
@@ -57,6 +58,22 @@ async def _sweep_forever(app: FastAPI, interval_s: float) -> None:
             log.exception("upload sweep failed")
 
 
+_imports_frozen = False
+
+
+def _freeze_imports() -> None:
+    """Move what the process imported (torch, numpy, SQLAlchemy: ~10^5 objects) out of the
+    collector's reach, once per process: it lives as long as the process, and rescanning it on
+    every full collection, which a stream of request messages triggers, cost ~20 % of a
+    1 GiB upload's server CPU (bench/ingest.py: 4.1-4.4 s -> 3.4-3.5 s). Only the first app
+    freezes, so an app created and dropped later (tests) is still collected."""
+    global _imports_frozen
+    if not _imports_frozen:
+        gc.collect()
+        gc.freeze()
+        _imports_frozen = True
+
+
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
@@ -69,6 +86,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.jobs = JobQueue(settings, app.state.sessionmaker, make_celery(settings))
     app.state.maps = MapCache(app.state.storage)
     sweeper = asyncio.create_task(_sweep_forever(app, settings.sweep_interval_s))
+    _freeze_imports()
     try:
         yield
     finally:
