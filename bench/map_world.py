@@ -28,6 +28,7 @@ import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -283,11 +284,24 @@ def projection_accuracy(
     }
 
 
-def gps_world(drives: int, minutes: float, seed: int, cache: Path) -> World:
+@dataclass
+class SimDrive:
+    """One simulated drive without a camera: its phone GPS and the SUMO ego truth."""
+
+    started_at_s: float  # Unix seconds of the drive's t = 0 (GPS clock, offset 0)
+    sample: Any  # ml.sim.phone_gps.GpsSample, positions in the town frame
+    track: Any  # ml.gps.Track of the sample
+    ego: Any  # ml.sim.traffic ego trace: .at(t_s) -> x, y, heading, speed (town frame)
+
+
+def simulate_gps_drives(
+    drives: int, minutes: float, seed: int, cache: Path
+) -> tuple[LocalFrame, list[Intersection], Any, list[SimDrive]]:
     """The drive world without cameras: SUMO ego traces + the phone GPS model, true nodes.
 
     Same town, route plan, traffic and GPS noise as simulate_world, but no video is rendered,
     so a world with enough traversals per segment (issue 6 asks >= 3) takes seconds a drive.
+    Returns the nodes' frame, the true nodes, the town and the drives.
     """
     from ml.roadmap.planning import PlanConfig, plan_routes, split_plan
     from ml.sim.phone_gps import sample_gps, to_track
@@ -331,18 +345,28 @@ def gps_world(drives: int, minutes: float, seed: int, cache: Path) -> World:
                 n, float(x[0]), float(y[0]), float(np.clip(r + GPS_MARGIN_M, MIN_RADIUS_M, 25.0))
             )
         )
-    gps, true_xy, true_h = [], [], []
+    out = []
     for dc, roads in zip(configs, split_plan(town.graph, plan, drives), strict=True):
         ego, _ = run_traffic(town, roads, dc.duration_s, dc.traffic)
         rng = np.random.default_rng([dc.seed, 2])
+        start = dc.started_at.timestamp()
         sample = sample_gps(ego.t_s, ego.x_m, ego.y_m, ego.heading_rad, ego.speed_mps,
-                            dc.started_at.timestamp(), 0.0, dc.gps, rng)  # fmt: skip
+                            start, 0.0, dc.gps, rng)  # fmt: skip
         lon, lat = town.to_lonlat(sample.x_m, sample.y_m)
-        smoothed = smooth_track(to_track(sample, lon, lat), AnnotateConfig(), frame)
+        out.append(SimDrive(start, sample, to_track(sample, lon, lat), ego))
+    return frame, nodes, town, out
+
+
+def gps_world(drives: int, minutes: float, seed: int, cache: Path) -> World:
+    """simulate_gps_drives, each drive RTS-smoothed and sampled every SAMPLE_DT_S."""
+    frame, nodes, town, sims = simulate_gps_drives(drives, minutes, seed, cache)
+    gps, true_xy, true_h = [], [], []
+    for sim in sims:
+        smoothed = smooth_track(sim.track, AnnotateConfig(), frame)
         for seg in smoothed.segments:
             gps.append(seg.position_at(np.arange(seg.t_start_s, seg.t_end_s, SAMPLE_DT_S)))
-        t = np.arange(0.0, ego.t_s[-1], 1.0 / 30.0)
-        x, y, heading, _ = ego.at(t)
+        t = np.arange(0.0, sim.ego.t_s[-1], 1.0 / 30.0)
+        x, y, heading, _ = sim.ego.at(t)
         tlon, tlat = town.to_lonlat(x, y)
         lx, ly = frame.to_local(tlat, tlon)
         true_xy.append(np.stack((lx, ly), axis=1))

@@ -718,14 +718,23 @@ def build_map(
     tracks_xy_m: Sequence[FloatArray], nodes: NodeIndex, config: MapBuildConfig
 ) -> RoadMap:
     """Tracks (local frame, dense) + nodes -> the analytical map (paper steps 1-3 + pinning)."""
+    return build_map_aligned(tracks_xy_m, nodes, config)[0]
+
+
+def build_map_aligned(
+    tracks_xy_m: Sequence[FloatArray], nodes: NodeIndex, config: MapBuildConfig
+) -> tuple[RoadMap, list[FloatArray]]:
+    """build_map, and the tracks with their estimated slow GPS error taken off (the input
+    tracks when config.align_iterations is 0): ml.roadmap.refine corrects labels with them."""
     buckets = bucket_tracks(tracks_xy_m, nodes, config)
+    aligned = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in tracks_xy_m]
     if config.align_iterations:
-        _, buckets = align_passes(tracks_xy_m, nodes, config, buckets)
+        aligned, buckets = align_passes(tracks_xy_m, nodes, config, buckets)
     initial = drop_rare(fit_initial(buckets, config), config.min_traversals)
     segments = refit_with_neighbours(initial, config)
     if config.pin_joins:
         segments = pin_joins(segments, config)
-    return RoadMap(nodes, segments, config.sample_step_m)
+    return RoadMap(nodes, segments, config.sample_step_m), aligned
 
 
 @dataclass(frozen=True)
