@@ -24,6 +24,12 @@ from ml.roadmap.segments import RoadMap
 MAP_DOCUMENT = "map.json"
 MAP_GEOJSON = "map.geojson"
 MAP_PNG = "map.png"
+# Per drive, its estimated slow GPS error (ml.roadmap.refine), and its labels refined by it.
+MAP_CORRECTIONS = "corrections.npz"
+
+
+def refined_labels_name(drive_id: str) -> str:
+    return f"labels-{drive_id}.npz"
 
 
 @dataclass(frozen=True, eq=False)

@@ -6,6 +6,7 @@ jobs with observable side effects (files and rows) that exercise the machinery e
 
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import shutil
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
 from app import areas
 from app.db import session_scope
@@ -33,9 +35,14 @@ from app.models import (
     MapVersion,
     NodeStatus,
 )
-from app.runtime import MAP_DOCUMENT, MAP_GEOJSON, MAP_PNG
-from ml.annotate import AnnotateConfig, smooth_track
-from ml.drive_annotation import REPORT, DriveAnnotationConfig, annotate_drive
+from app.runtime import (
+    MAP_CORRECTIONS,
+    MAP_DOCUMENT,
+    MAP_GEOJSON,
+    MAP_PNG,
+    refined_labels_name,
+)
+from ml.drive_annotation import LABELS, REPORT, DriveAnnotationConfig, annotate_drive
 from ml.frames import FramesError
 from ml.geo import LocalFrame
 from ml.gps import Track, read_track_csv
@@ -44,7 +51,15 @@ from ml.roadmap.graph import Intersection, NodeIndex
 from ml.roadmap.mapjson import map_json_bytes, road_map_to_json
 from ml.roadmap.plots import map_over_traces_png
 from ml.roadmap.proposals import ProposalConfig, match_node_ids, propose_nodes
-from ml.roadmap.segments import MapBuildConfig, build_map, join_stats
+from ml.roadmap.refine import (
+    DriveCorrection,
+    clip_passes,
+    corrections_npz,
+    drive_corrections,
+    refine_labels,
+    sampled_passes,
+)
+from ml.roadmap.segments import MapBuildConfig, build_map_aligned, join_stats
 
 
 @job_handler("test.write")
@@ -240,10 +255,21 @@ MAP_SAMPLE_DT_S = 0.1  # smoothed tracks sampled densely: ~1 m apart at town spe
 
 
 @dataclass(frozen=True)
+class _AreaDrive:
+    drive_id: str
+    track_sha256: str
+    track_key: str
+    track_source: str
+    labels_key: str | None  # the annotation's labels.npz and report.json, when stored
+    report_key: str | None
+    labels_sha256: str  # "" without labels: refined labels depend on them too
+
+
+@dataclass(frozen=True)
 class _AreaInputs:
     frame: LocalFrame
     box_m: tuple[float, float, float, float]  # x_min, y_min, x_max, y_max in the frame
-    drives: list[tuple[str, str, str, str]]  # drive id, track sha256, storage key, source
+    drives: list[_AreaDrive]
     accepted: list[Intersection]
     known: list[Intersection]  # every node id the area has had a place for
     latest: tuple[int, str] | None  # latest version number and its input hash
@@ -268,7 +294,7 @@ def _area_inputs(ctx: JobContext, area_id: str) -> _AreaInputs:
         for drive in annotated:
             blob = session.get(Blob, drive.track_sha256) if drive.track_sha256 else None
             if blob is not None and areas.overlaps(area, (drive.annotation or {}).get("bounds")):
-                drives.append((drive.id, blob.sha256, blob.storage_key, drive.track_source or ""))
+                drives.append(_area_drive(session, drive, blob))
         latest = session.scalars(
             select(MapVersion)
             .where(MapVersion.area_id == area_id)
@@ -286,32 +312,56 @@ def _area_inputs(ctx: JobContext, area_id: str) -> _AreaInputs:
         )
 
 
-def _clip_to_box(xy_m: np.ndarray, box_m: tuple[float, float, float, float]) -> list[np.ndarray]:
-    """The runs of a track inside the area: a drive that leaves and comes back is two pieces."""
-    x0, y0, x1, y1 = box_m
-    inside = (xy_m[:, 0] >= x0) & (xy_m[:, 0] <= x1) & (xy_m[:, 1] >= y0) & (xy_m[:, 1] <= y1)
-    edges = np.flatnonzero(np.diff(np.concatenate(([0], inside.astype(np.int8), [0]))))
-    return [xy_m[a:b] for a, b in zip(edges[::2], edges[1::2], strict=True) if b - a >= 2]
+def _area_drive(session: Session, drive: Drive, track: Blob) -> _AreaDrive:
+    job_id = (drive.annotation or {}).get("job_id")
+    stored = {
+        a.name: a
+        for a in session.scalars(
+            select(JobArtifact).where(
+                JobArtifact.job_id == job_id, JobArtifact.name.in_((LABELS, REPORT))
+            )
+        )
+    }
+    labels, report = stored.get(LABELS), stored.get(REPORT)
+    return _AreaDrive(
+        drive_id=drive.id,
+        track_sha256=track.sha256,
+        track_key=track.storage_key,
+        track_source=drive.track_source or "",
+        labels_key=labels.storage_key if labels and report else None,
+        report_key=report.storage_key if labels and report else None,
+        labels_sha256=labels.sha256 if labels and report else "",
+    )
 
 
-def _area_tracks(ctx: JobContext, inputs: _AreaInputs) -> list[np.ndarray]:
-    tracks: list[np.ndarray] = []
-    for i, (_, _, key, source) in enumerate(inputs.drives):
+@dataclass(frozen=True)
+class _AreaTracks:
+    """The drives' smoothed passes inside the area, one piece per run inside its box."""
+
+    owners: list[str]  # drive id of each piece
+    times_s: list[np.ndarray]  # GPS-clock times (K,)
+    xy_m: list[np.ndarray]  # area frame (K, 2)
+
+
+def _area_tracks(ctx: JobContext, inputs: _AreaInputs) -> _AreaTracks:
+    out = _AreaTracks([], [], [])
+    for i, drive in enumerate(inputs.drives):
         ctx.check_cancelled()
-        track = read_track_csv(ctx.storage.get_bytes(key), source or "csv")
-        drive = smooth_track(track, AnnotateConfig(), inputs.frame)
-        for seg in drive.segments:
-            xy = seg.position_at(np.arange(seg.t_start_s, seg.t_end_s, MAP_SAMPLE_DT_S))
-            tracks.extend(_clip_to_box(xy[np.isfinite(xy).all(axis=1)], inputs.box_m))
+        track = read_track_csv(ctx.storage.get_bytes(drive.track_key), drive.track_source or "csv")
+        passes = sampled_passes(track, inputs.frame, MAP_SAMPLE_DT_S)
+        for t, xy in clip_passes(passes, inputs.box_m):
+            out.owners.append(drive.drive_id)
+            out.times_s.append(t)
+            out.xy_m.append(xy)
         ctx.progress(0.05 + 0.35 * (i + 1) / len(inputs.drives), f"smoothed drive {i + 1}")
-    return tracks
+    return out
 
 
 def _input_hash(inputs: _AreaInputs, build: MapBuildConfig, proposal: ProposalConfig) -> str:
     digest = hashlib.sha256()
     digest.update(repr((build, proposal, inputs.frame.to_dict())).encode())
-    for _, sha, _, _ in inputs.drives:
-        digest.update(sha.encode())
+    for drive in inputs.drives:
+        digest.update(f"{drive.track_sha256}:{drive.labels_sha256}".encode())
     for node in sorted(inputs.accepted, key=lambda n: n.node_id):
         digest.update(repr(node).encode())
     return digest.hexdigest()
@@ -347,7 +397,8 @@ def build_map_job(ctx: JobContext) -> dict[str, Any]:
     input_sha = _input_hash(inputs, build, proposal)
     if inputs.latest is not None and inputs.latest[1] == input_sha:
         return {"version": inputs.latest[0], "unchanged": True}
-    tracks = _area_tracks(ctx, inputs)
+    passes = _area_tracks(ctx, inputs)
+    tracks = passes.xy_m
     ctx.progress(0.4, "proposing nodes")
     proposed = _proposed_nodes(ctx, area_id, inputs, tracks)
     nodes, node_source = (
@@ -357,11 +408,11 @@ def build_map_job(ctx: JobContext) -> dict[str, Any]:
         raise JobFailed(f"area {area_id}: no nodes given and none found in the tracks")
     ctx.check_cancelled()
     ctx.progress(0.5, f"fitting segments between {len(nodes)} nodes")
-    road_map = build_map(tracks, NodeIndex.build(nodes), build)
+    road_map, aligned = build_map_aligned(tracks, NodeIndex.build(nodes), build)
     if not road_map.segments:
         raise JobFailed(f"area {area_id}: no road between two nodes was driven")
     joins = join_stats(road_map.segments)
-    stats = {
+    stats: dict[str, Any] = {
         "drives": len(inputs.drives),
         "track_km": round(
             sum(float(np.sum(np.linalg.norm(np.diff(t, axis=0), axis=1))) for t in tracks) / 1000.0,
@@ -387,15 +438,67 @@ def build_map_job(ctx: JobContext) -> dict[str, Any]:
         ),
         (MAP_PNG, map_over_traces_png(road_map, tracks), "image/png"),
     ):
-        key = ctx.write_artifact(name, data)
-        files[name] = {
-            "storage_key": key,
-            "sha256": hashlib.sha256(data).hexdigest(),
-            "size_bytes": len(data),
-            "media_type": media_type,
-        }
+        files[name] = _version_file(ctx, name, data, media_type)
+    ctx.progress(0.9, "refining the drives' labels against the map")
+    corrections = drive_corrections(passes.owners, passes.times_s, tracks, aligned)
+    files[MAP_CORRECTIONS] = _version_file(
+        ctx, MAP_CORRECTIONS, corrections_npz(corrections, inputs.frame), NPZ_MEDIA_TYPE
+    )
+    stats["refined_labels"] = _refine_drive_labels(ctx, inputs, corrections, files)
     version = _record_version(ctx, area_id, input_sha, node_source, stats, files, inputs)
     return {"version": version, **stats}
+
+
+NPZ_MEDIA_TYPE = "application/octet-stream"
+
+
+def _version_file(ctx: JobContext, name: str, data: bytes, media_type: str) -> dict[str, Any]:
+    return {
+        "storage_key": ctx.write_artifact(name, data),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "size_bytes": len(data),
+        "media_type": media_type,
+    }
+
+
+def _refine_drive_labels(
+    ctx: JobContext,
+    inputs: _AreaInputs,
+    corrections: dict[str, DriveCorrection],
+    files: dict[str, Any],
+) -> dict[str, Any]:
+    """Each drive's labels with its slow GPS error (as the map build estimated it) taken
+    off, stored as the version's `labels-<drive>.npz`; returns counts for the stats."""
+    drives, frames, refined, shift_m2 = 0, 0, 0, 0.0
+    for drive in inputs.drives:
+        correction = corrections.get(drive.drive_id)
+        if correction is None or drive.labels_key is None or drive.report_key is None:
+            continue
+        ctx.check_cancelled()
+        report = json.loads(ctx.storage.get_bytes(drive.report_key))
+        with np.load(io.BytesIO(ctx.storage.get_bytes(drive.labels_key))) as npz:
+            labels = {k: npz[k] for k in npz.files}
+        label_frame = LocalFrame.from_dict(report["local_frame"])
+        out = refine_labels(labels, label_frame, correction, inputs.frame)
+        moved = out["map_refined"]
+        shift_m2 += float(
+            np.sum((out["x_m"][moved] - labels["x_m"][moved]) ** 2)
+            + np.sum((out["y_m"][moved] - labels["y_m"][moved]) ** 2)
+        )
+        buf = io.BytesIO()
+        arrays: dict[str, Any] = out
+        np.savez_compressed(buf, **arrays)
+        name = refined_labels_name(drive.drive_id)
+        files[name] = _version_file(ctx, name, buf.getvalue(), NPZ_MEDIA_TYPE)
+        drives += 1
+        frames += int(labels["state_valid"].sum())
+        refined += int(moved.sum())
+    return {
+        "drives": drives,
+        "frames": frames,
+        "frames_refined": refined,
+        "shift_rms_m": round(math.sqrt(shift_m2 / refined), 3) if refined else 0.0,
+    }
 
 
 def _record_version(
@@ -420,7 +523,7 @@ def _record_version(
             node_source=node_source,
             stats=stats,
             files=files,
-            drive_ids=[d[0] for d in inputs.drives],
+            drive_ids=[d.drive_id for d in inputs.drives],
         )
         session.add(version)
         session.flush()

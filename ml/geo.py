@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -102,6 +102,13 @@ class LocalFrame:
             "origin_lat_deg": float(self.origin_lat_deg),
             "origin_lon_deg": float(self.origin_lon_deg),
         }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LocalFrame:
+        """The frame to_dict described."""
+        if data.get("proj") != "tmerc":
+            raise ValueError(f"not a local tmerc frame: {data!r}")
+        return cls(float(data["origin_lat_deg"]), float(data["origin_lon_deg"]))
 
 
 # --------------------------------------------------------------------------- headings

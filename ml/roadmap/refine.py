@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.ndimage import gaussian_filter1d  # type: ignore[import-untyped]
 
 from ml.annotate import AnnotateConfig, smooth_track
 from ml.geo import LocalFrame
@@ -36,6 +37,11 @@ FloatArray = npt.NDArray[np.float64]
 # A label further than this from every estimate of its drive's error is left as it was: the
 # error is only known where the drive was inside the area, and it decorrelates in ~30 s.
 MAX_EXTRAPOLATION_S = 5.0
+# The estimate is linear between knots 2 s apart and follows some of the pass's white noise
+# too; the error itself decorrelates in ~30 s. Smoothing it over 10 s (Gaussian sigma) measured
+# better on the drive world (seed 2026 / 7, label RMS on the true nodes 3.93 / 3.78 m -> 3.55 /
+# 3.49 m, on proposed nodes 3.39 / 3.20 -> 3.32 / 3.17 m) and on the tests' block.
+SMOOTH_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -69,15 +75,22 @@ def drive_corrections(
     times_s: Sequence[FloatArray],
     tracks_xy_m: Sequence[FloatArray],
     aligned_xy_m: Sequence[FloatArray],
+    smooth_s: float = SMOOTH_S,
 ) -> dict[str, DriveCorrection]:
-    """Per drive, its pieces' (track - aligned) joined in time order.
+    """Per drive, its pieces' (track - aligned), each Gaussian-smoothed over smooth_s, joined
+    in time order.
 
-    owners[i], times_s[i] (K_i,): the drive and GPS-clock times of track piece i;
+    owners[i], times_s[i] (K_i,): the drive and GPS-clock times (uniform) of track piece i;
     tracks_xy_m[i], aligned_xy_m[i] (K_i, 2): the piece before and after align_passes.
     """
     pieces: dict[str, list[tuple[FloatArray, FloatArray]]] = {}
     for owner, t, raw, fixed in zip(owners, times_s, tracks_xy_m, aligned_xy_m, strict=True):
-        pieces.setdefault(owner, []).append((np.asarray(t, float), np.asarray(raw) - fixed))
+        t = np.asarray(t, dtype=np.float64)
+        err = np.asarray(raw, dtype=np.float64) - fixed
+        if smooth_s > 0 and t.size > 1:
+            dt = float(np.median(np.diff(t)))
+            err = gaussian_filter1d(err, smooth_s / dt, axis=0, mode="nearest")
+        pieces.setdefault(owner, []).append((t, err))
     out = {}
     for owner, parts in pieces.items():
         t = np.concatenate([p[0] for p in parts])

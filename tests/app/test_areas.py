@@ -1,12 +1,17 @@
 """Areas and maps end to end: GPS uploaded by tus, map.build on a real worker, the map API.
 
 The drives are a synthetic square block with an arm out of each corner, driven both ways round
-at 1 Hz with 2 m GPS noise. Annotation needs video and is tested on its own
-(test_annotate_job.py); here each drive's GPS is uploaded for real and the drive is then
-marked annotated, which is all map.build reads.
+at 1 Hz with 2 m GPS noise; two drives also carry a slow GPS error (a constant offset of
+5 m). Annotation needs video and is tested on its own (test_annotate_job.py); here each drive's
+GPS is uploaded for real, labelled by ml.annotate.annotate_track (what annotate.drive runs on
+the track) and stored as a finished annotation job's artifacts, and the drive is then marked
+annotated, which is all map.build reads.
 """
 
+import hashlib
+import io
 import itertools
+import json
 from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
@@ -15,9 +20,14 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from sqlalchemy.orm import Session
 
+from app.config import Settings
 from app.db import make_engine, make_sessionmaker, session_scope
-from app.models import Drive, DriveState, MapVersion
+from app.models import Drive, DriveState, Job, JobArtifact, JobStatus, MapVersion
+from app.storage import storage_from_settings
+from ml.annotate import annotate_track
+from ml.drive_annotation import LABELS, REPORT
 from ml.geo import LocalFrame
 from ml.gps import Track, write_track_csv
 from tests import tus_helpers as tus
@@ -49,16 +59,28 @@ def _point(name: str) -> np.ndarray:
     return np.array(CORNERS[name] if name.isupper() else ARMS[name.upper()], dtype=float)
 
 
-def gps_track(route: list[str], seed: int, start_s: float) -> Track:
-    """1 Hz fixes at 10 m/s along the route's right lane, 2 m Gaussian noise."""
+# Drive index -> its slow GPS error (east, north), metres: the map build should take it off.
+BIASED = {1: (4.0, -3.0), 8: (-3.0, 4.0)}
+LABEL_HZ = 2.0
+
+
+def true_xy(route: list[str]) -> np.ndarray:
+    """1 Hz positions at 10 m/s along the route's right lane."""
     legs = []
     for a, b in itertools.pairwise([_point(n) for n in route]):
         d = (b - a) / np.linalg.norm(b - a)
         right = LANE_M * np.array([d[1], -d[0]])
         steps = np.arange(0.0, np.linalg.norm(b - a), 10.0)[:, None]
         legs.append(a + right + steps * d)
-    xy = np.concatenate(legs)
-    xy = xy + np.random.default_rng(seed).normal(0.0, 2.0, xy.shape)
+    return np.concatenate(legs)
+
+
+def gps_track(
+    route: list[str], seed: int, start_s: float, bias_m: tuple[float, float] = (0.0, 0.0)
+) -> Track:
+    """Fixes at true_xy with 2 m Gaussian noise plus bias_m."""
+    xy = true_xy(route)
+    xy = xy + np.random.default_rng(seed).normal(0.0, 2.0, xy.shape) + np.asarray(bias_m)
     lat, lon = LocalFrame(*ORIGIN).to_wgs84(xy[:, 0], xy[:, 1])
     n = len(xy)
     nan = np.full(n, np.nan)
@@ -66,41 +88,64 @@ def gps_track(route: list[str], seed: int, start_s: float) -> Track:
 
 
 @pytest.fixture
-def stack(tmp_path: Path, database_factory) -> Iterator[tuple[httpx.Client, FleetKeys, str]]:  # type: ignore[no-untyped-def]
+def stack(tmp_path: Path, database_factory) -> Iterator[tuple[httpx.Client, FleetKeys, Settings]]:  # type: ignore[no-untyped-def]
     with api_and_worker(tmp_path, database_factory(), "maps") as (http, keys, settings):
-        yield http, keys, settings.resolved_database_url
+        yield http, keys, settings
 
 
-def _mark_annotated(database_url: str, drive_id: str, track: Track) -> None:
-    engine = make_engine(database_url)
+def _store_labels(session: Session, settings: Settings, drive: Drive, track: Track) -> str:
+    """The track's real labels and report as a succeeded annotate.drive job's artifacts."""
+    t = np.arange(track.t_s[0], track.t_s[-1], 1.0 / LABEL_HZ)
+    labels, report = annotate_track(track, t)
+    job = Job(kind="annotate.drive", fleet_id=drive.fleet_id, status=JobStatus.succeeded.value)
+    job.payload = {"drive_id": drive.id}
+    session.add(job)
+    session.flush()
+    buf = io.BytesIO()
+    arrays: dict[str, Any] = labels
+    np.savez_compressed(buf, **arrays)
+    storage = storage_from_settings(settings)
+    for name, data in ((LABELS, buf.getvalue()), (REPORT, json.dumps(report).encode())):
+        key = f"jobs/{job.id}/{name}"
+        storage.put_bytes(key, data)
+        sha = hashlib.sha256(data).hexdigest()
+        session.add(
+            JobArtifact(job_id=job.id, name=name, storage_key=key, sha256=sha, size_bytes=len(data))
+        )
+    return job.id
+
+
+def _mark_annotated(settings: Settings, drive_id: str, track: Track) -> None:
+    engine = make_engine(settings.resolved_database_url)
     with session_scope(make_sessionmaker(engine)) as session:
         drive = session.get(Drive, drive_id)
         assert drive is not None and drive.track_sha256 is not None
         drive.state = DriveState.annotated.value
         drive.annotation = {
+            "job_id": _store_labels(session, settings, drive, track),
             "bounds": {
                 "min_lat": float(track.lat_deg.min()),
                 "min_lon": float(track.lon_deg.min()),
                 "max_lat": float(track.lat_deg.max()),
                 "max_lon": float(track.lon_deg.max()),
-            }
+            },
         }
     engine.dispose()
 
 
-def upload_drives(http: httpx.Client, keys: FleetKeys, database_url: str) -> list[str]:
+def upload_drives(http: httpx.Client, keys: FleetKeys, settings: Settings) -> list[str]:
     ids = []
     for i, route in enumerate(ROUTES * 2):  # twice, fresh noise: >= 5 passes per fork
         started = datetime(2026, 5, 1, 8, i, tzinfo=UTC)
         drive = http.post(
             "/v1/drives", json=drive_body(started_at=started.isoformat()), headers=keys.headers()
         ).json()
-        track = gps_track(route, seed=i, start_s=started.timestamp())
+        track = gps_track(route, i, started.timestamp(), BIASED.get(i, (0.0, 0.0)))
         resp = tus.upload(
             http, keys.headers(), drive["id"], "gps", write_track_csv(track), f"d{i}.csv"
         )
         assert resp.status_code == 204, resp.text
-        _mark_annotated(database_url, drive["id"], track)
+        _mark_annotated(settings, drive["id"], track)
         ids.append(drive["id"])
     return ids
 
@@ -127,15 +172,15 @@ def _near(lat: float, lon: float, xy_m: tuple[float, float], tol_m: float) -> bo
 
 
 def test_map_from_proposed_nodes_then_admin_nodes(
-    stack: tuple[httpx.Client, FleetKeys, str],
+    stack: tuple[httpx.Client, FleetKeys, Settings],
 ) -> None:
-    http, keys, database_url = stack
+    http, keys, settings = stack
     admin, driver = keys.headers("admin"), keys.headers("driver")
     area = http.post("/v1/areas", json={"name": "block", "bounds": BOUNDS}, headers=admin)
     assert area.status_code == 201, area.text
     area_id = area.json()["id"]
     assert area.json()["active_map_version"] is None
-    drive_ids = upload_drives(http, keys, database_url)
+    drive_ids = upload_drives(http, keys, settings)
 
     job = _build(http, keys, area_id)
     assert job["status"] == "succeeded", job["error"]
@@ -151,7 +196,17 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     [version] = http.get(f"/v1/areas/{area_id}/maps", headers=driver).json()
     assert (version["version"], version["active"], version["node_source"]) == (1, True, "proposed")
     assert sorted(version["drive_ids"]) == sorted(drive_ids)
-    assert version["files"] == ["map.geojson", "map.json", "map.png"]
+    assert version["files"] == [
+        "corrections.npz",
+        *sorted(f"labels-{d}.npz" for d in drive_ids),
+        "map.geojson",
+        "map.json",
+        "map.png",
+    ]
+    refined = version["stats"]["refined_labels"]
+    assert refined["drives"] == len(drive_ids)
+    assert refined["frames_refined"] >= 0.9 * refined["frames"] > 0
+    _assert_labels_refined(http, driver, area_id, drive_ids)
     assert version["stats"]["join_max_gap_m"] <= 0.05
     base = f"/v1/areas/{area_id}/maps/1"
     doc = http.get(f"{base}/map.json", headers=driver)
@@ -227,15 +282,55 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     # Back to version 1, by hand: one active version at a time.
     back = http.post(f"/v1/areas/{area_id}/maps/1/activate", headers=admin)
     assert back.status_code == 200 and back.json()["active"] is True
-    engine = make_engine(database_url)
+    engine = make_engine(settings.resolved_database_url)
     with session_scope(make_sessionmaker(engine)) as session:
         actives = session.query(MapVersion).filter(MapVersion.active.is_(True)).all()
         assert [(v.area_id, v.version) for v in actives] == [(area_id, 1)]
     engine.dispose()
 
 
-def test_map_api_refuses_bad_input(stack: tuple[httpx.Client, FleetKeys, str]) -> None:
-    http, keys, database_url = stack
+def _labels_rms_m(labels: dict[str, np.ndarray], route: list[str]) -> float:
+    """RMS distance of the labelled positions to the true ones (at the label times)."""
+    truth = true_xy(route)
+    ok = labels["state_valid"]
+    t = labels["t_s"][ok] - labels["t_s"][0]  # the track starts at its first fix
+    x, y = LocalFrame(*ORIGIN).to_local(labels["lat_deg"][ok], labels["lon_deg"][ok])
+    tx = np.interp(t, np.arange(len(truth)), truth[:, 0])
+    ty = np.interp(t, np.arange(len(truth)), truth[:, 1])
+    return float(np.sqrt(np.mean((x - tx) ** 2 + (y - ty) ** 2)))
+
+
+def _assert_labels_refined(
+    http: httpx.Client, headers: dict[str, str], area_id: str, drive_ids: list[str]
+) -> None:
+    """The biased drives' refined labels lose much of their offset (measured: 5.2 -> 3.4 m and
+    6.4 -> 5.1 m RMS) and the fleet's labels as a whole are no worse; futures stay as the GPS
+    gave them. The unbiased drives that share the arms with the biased ones take some of their
+    offset (up to +1.2 m): two of four passes there are off by 5 m, so the consensus is too."""
+    corrections = http.get(f"/v1/areas/{area_id}/maps/1/corrections.npz", headers=headers)
+    assert corrections.status_code == 200
+    with np.load(io.BytesIO(corrections.content)) as npz:
+        assert {f"{d}/err_m" for d in drive_ids} <= set(npz.files)
+    sq_before, sq_after = [], []
+    for i, (drive_id, route) in enumerate(zip(drive_ids, ROUTES * 2, strict=True)):
+        resp = http.get(f"/v1/areas/{area_id}/maps/1/labels-{drive_id}.npz", headers=headers)
+        assert resp.status_code == 200
+        with np.load(io.BytesIO(resp.content)) as npz:
+            refined = {k: npz[k] for k in npz.files}
+        track = gps_track(route, i, refined["t_s"][0], BIASED.get(i, (0.0, 0.0)))
+        labels, _ = annotate_track(track, refined["t_s"])
+        before, after = _labels_rms_m(labels, route), _labels_rms_m(refined, route)
+        if i in BIASED:
+            assert before >= 4.0 and after <= 0.85 * before, (i, before, after)
+        sq_before.append(before**2)
+        sq_after.append(after**2)
+        both = labels["future_valid"]
+        np.testing.assert_array_equal(refined["future_xy_m"][both], labels["future_xy_m"][both])
+    assert np.mean(sq_after) <= np.mean(sq_before), (sq_before, sq_after)
+
+
+def test_map_api_refuses_bad_input(stack: tuple[httpx.Client, FleetKeys, Settings]) -> None:
+    http, keys, settings = stack
     admin, driver = keys.headers("admin"), keys.headers("driver")
     bad = {**BOUNDS, "min_lat": 60.2}
     tus.assert_problem(
@@ -306,7 +401,7 @@ def test_map_api_refuses_bad_input(stack: tuple[httpx.Client, FleetKeys, str]) -
     )
 
     # With a map: an unknown node and a pose off the map are 404 and 422.
-    upload_drives(http, keys, database_url)
+    upload_drives(http, keys, settings)
     assert _build(http, keys, area_id)["status"] == "succeeded"
     tus.assert_problem(
         http.get(route, params={**query, "to": "nope"}, headers=driver), 404, "node_not_found", "to"
