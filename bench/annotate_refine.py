@@ -12,6 +12,9 @@ proposed from the tracks, exactly as the map.build job does (sampled_passes -> c
 Printed per label set: raw fix error RMS, label position RMS and its ratio to raw (issue 5:
 <= 0.6), median heading error, ADE of the 7 s future vs the true future, MAE of the 7
 per-second speeds, and the share of frames refined. Figures are over all drives' frames.
+Measured (seeds 2026 / 7 / 11): ratio 0.66 / 0.61 / 0.65 GPS only -> 0.51 / 0.47 / 0.45
+refined on proposed nodes, 0.55 / 0.52 / 0.46 on the true nodes; heading and futures are
+unchanged by design (ml/roadmap/refine.py).
 """
 
 from __future__ import annotations
@@ -104,7 +107,9 @@ def main() -> int:
     ap.add_argument("--dir", type=Path, default=Path("var/bench/annotate_refine"))
     args = ap.parse_args()
     args.dir.mkdir(parents=True, exist_ok=True)
-    area_frame, true_nodes, town, sims = cached_drives(args.drives, args.minutes, args.seed, args.dir)
+    area_frame, true_nodes, town, sims = cached_drives(
+        args.drives, args.minutes, args.seed, args.dir
+    )
     config = AnnotateConfig()
     labels, frames = [], []
     for sim in sims:
@@ -135,7 +140,9 @@ def main() -> int:
         row = score(sims, town, refined, frames)
         row["build_s"] = time.perf_counter() - started
         rows.append((f"refined, {name}", row))
-    print(f"{args.drives} drives x {args.minutes:g} min, seed {args.seed}, labels at {LABEL_HZ:g} Hz")
+    print(
+        f"{args.drives} drives x {args.minutes:g} min, seed {args.seed}, labels at {LABEL_HZ:g} Hz"
+    )
     print(f"{'labels':<26} raw m  pos m  ratio  hdg° med  ADE m  spd7 MAE  refined")
     for name, r in rows:
         print(
@@ -144,7 +151,8 @@ def main() -> int:
             f"  {100 * r['refined']:6.1f}%"
         )
     best = min(r["ratio"] for _, r in rows[1:])
-    print(f"{'PASS' if best <= TARGET_RATIO else 'MISS'}: refined ratio {best:.2f} (<= {TARGET_RATIO})")
+    verdict = "PASS" if best <= TARGET_RATIO else "MISS"
+    print(f"{verdict}: refined ratio {best:.2f} (<= {TARGET_RATIO})")
     return 0
 
 
