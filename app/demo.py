@@ -317,6 +317,12 @@ def _print_map(
         f"joins: gap <= {stats['join_max_gap_m']:.3f} m, kink <= "
         f"{stats['join_max_kink_deg']:.2f} deg; plot {plot}"
     )
+    refined = stats.get("refined_labels") or {}
+    console.print(
+        f"labels refined against the map: {refined.get('drives', 0)} drives, "
+        f"{refined.get('frames_refined', 0)} of {refined.get('frames', 0)} labelled frames moved "
+        f"by {refined.get('shift_rms_m', 0.0):.2f} m RMS (each drive's slow GPS error)"
+    )
     doc = api(
         base_url,
         keys[Role.driver],
