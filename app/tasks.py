@@ -290,11 +290,12 @@ def _area_inputs(ctx: JobContext, area_id: str) -> _AreaInputs:
             .where(Drive.fleet_id == ctx.fleet_id, Drive.state == DriveState.annotated.value)
             .order_by(Drive.id)
         ).all()
-        drives = []
+        inside = []
         for drive in annotated:
             blob = session.get(Blob, drive.track_sha256) if drive.track_sha256 else None
             if blob is not None and areas.overlaps(area, (drive.annotation or {}).get("bounds")):
-                drives.append(_area_drive(session, drive, blob))
+                inside.append((drive, blob))
+        drives = _area_drives(session, inside)
         latest = session.scalars(
             select(MapVersion)
             .where(MapVersion.area_id == area_id)
@@ -312,26 +313,36 @@ def _area_inputs(ctx: JobContext, area_id: str) -> _AreaInputs:
         )
 
 
-def _area_drive(session: Session, drive: Drive, track: Blob) -> _AreaDrive:
-    job_id = (drive.annotation or {}).get("job_id")
+def _area_drives(session: Session, drives: list[tuple[Drive, Blob]]) -> list[_AreaDrive]:
+    """Each drive with its track and, when both are stored, its annotation's labels and
+    report (one query for all the drives' artifacts)."""
+    job_ids = [str((d.annotation or {}).get("job_id") or "") for d, _ in drives]
     stored = {
-        a.name: a
+        (a.job_id, a.name): a
         for a in session.scalars(
             select(JobArtifact).where(
-                JobArtifact.job_id == job_id, JobArtifact.name.in_((LABELS, REPORT))
+                JobArtifact.job_id.in_([j for j in job_ids if j]),
+                JobArtifact.name.in_((LABELS, REPORT)),
             )
         )
     }
-    labels, report = stored.get(LABELS), stored.get(REPORT)
-    return _AreaDrive(
-        drive_id=drive.id,
-        track_sha256=track.sha256,
-        track_key=track.storage_key,
-        track_source=drive.track_source or "",
-        labels_key=labels.storage_key if labels and report else None,
-        report_key=report.storage_key if labels and report else None,
-        labels_sha256=labels.sha256 if labels and report else "",
-    )
+    out = []
+    for (drive, track), job_id in zip(drives, job_ids, strict=True):
+        labels, report = stored.get((job_id, LABELS)), stored.get((job_id, REPORT))
+        if labels is None or report is None:
+            labels = report = None
+        out.append(
+            _AreaDrive(
+                drive_id=drive.id,
+                track_sha256=track.sha256,
+                track_key=track.storage_key,
+                track_source=drive.track_source or "csv",
+                labels_key=labels.storage_key if labels else None,
+                report_key=report.storage_key if report else None,
+                labels_sha256=labels.sha256 if labels else "",
+            )
+        )
+    return out
 
 
 @dataclass(frozen=True)
@@ -347,7 +358,7 @@ def _area_tracks(ctx: JobContext, inputs: _AreaInputs) -> _AreaTracks:
     out = _AreaTracks([], [], [])
     for i, drive in enumerate(inputs.drives):
         ctx.check_cancelled()
-        track = read_track_csv(ctx.storage.get_bytes(drive.track_key), drive.track_source or "csv")
+        track = read_track_csv(ctx.storage.get_bytes(drive.track_key), drive.track_source)
         passes = sampled_passes(track, inputs.frame, MAP_SAMPLE_DT_S)
         for t, xy in clip_passes(passes, inputs.box_m):
             out.owners.append(drive.drive_id)
