@@ -3,6 +3,8 @@
 import base64
 import binascii
 import json
+import mimetypes
+from dataclasses import dataclass
 from datetime import datetime
 
 from sqlalchemy import select
@@ -10,8 +12,17 @@ from sqlalchemy.orm import Session, selectinload
 
 from app.db import on_commit
 from app.errors import Problem
-from app.models import Blob, Drive, DriveFile, Job, Upload, UploadState
-from app.schemas import DriveFileRead, DriveRead, TrackSummary, UploadRead
+from app.models import Blob, Drive, DriveFile, Job, JobArtifact, MapVersion, Upload, UploadState
+from app.runtime import refined_labels_name
+from app.schemas import (
+    AnnotationFileRead,
+    DriveAnnotationRead,
+    DriveFileRead,
+    DriveRead,
+    RefinedLabelsRead,
+    TrackSummary,
+    UploadRead,
+)
 from app.storage import Storage
 from app.tus import partial_paths
 
@@ -32,6 +43,91 @@ def get_drive(session: Session, fleet_id: str, drive_id: str, *, field: str = "d
             field=field,
         )
     return drive
+
+
+LABELS_FILE = "labels.npz"  # ml.drive_annotation.LABELS; app/ reads ml's outputs by name only
+
+
+@dataclass(frozen=True)
+class Annotation:
+    """A drive's latest successful annotation: its job's artifacts, and the active map
+    versions that refined its current labels (most frames refined first)."""
+
+    drive_id: str
+    job_id: str
+    artifacts: dict[str, JobArtifact]
+    refined: list[MapVersion]
+
+    @property
+    def best_labels(self) -> tuple[str, str, MapVersion | None]:
+        """(storage key, sha256, the version it comes from or None for the GPS-only labels)."""
+        if self.refined:
+            entry = self.refined[0].files[refined_labels_name(self.drive_id)]
+            return entry["storage_key"], entry["sha256"], self.refined[0]
+        labels = self.artifacts[LABELS_FILE]
+        return labels.storage_key, labels.sha256, None
+
+
+def get_annotation(session: Session, drive: Drive) -> Annotation:
+    """The drive's annotation, or 409 while it has none (not yet annotated, or it failed)."""
+    summary = drive.annotation or {}
+    job_id = str(summary.get("job_id") or "")
+    artifacts = {}
+    if job_id and "error" not in summary:
+        artifacts = {
+            a.name: a
+            for a in session.scalars(select(JobArtifact).where(JobArtifact.job_id == job_id))
+        }
+    if LABELS_FILE not in artifacts:
+        raise Problem(
+            409,
+            "drive_not_annotated",
+            f"Drive {drive.id!r} has no annotation yet (state {drive.state}"
+            + (f": {summary['error']}" if "error" in summary else "")
+            + ").",
+            fix="Wait until the drive is `annotated` (GET /v1/drives/{id}), or retry its "
+            "failed annotate.drive job (POST /v1/jobs/{job_id}/retry).",
+            field="drive_id",
+        )
+    name = refined_labels_name(drive.id)
+    current = artifacts[LABELS_FILE].sha256
+    versions = session.scalars(
+        select(MapVersion).where(MapVersion.fleet_id == drive.fleet_id, MapVersion.active.is_(True))
+    ).all()
+    refined = sorted(
+        (v for v in versions if (v.files.get(name) or {}).get("source_sha256") == current),
+        key=lambda v: (-int(v.files[name].get("frames_refined", 0)), v.area_id),
+    )
+    return Annotation(drive.id, job_id, artifacts, refined)
+
+
+def media_type(name: str) -> str:
+    return mimetypes.guess_type(name)[0] or "application/octet-stream"
+
+
+def annotation_read(drive: Drive, found: Annotation) -> DriveAnnotationRead:
+    name = refined_labels_name(drive.id)
+    return DriveAnnotationRead(
+        drive_id=drive.id,
+        job_id=found.job_id,
+        summary=drive.annotation or {},
+        files=[
+            AnnotationFileRead(
+                name=a.name, size_bytes=a.size_bytes, sha256=a.sha256, media_type=media_type(a.name)
+            )
+            for _, a in sorted(found.artifacts.items())
+        ],
+        refined_labels=[
+            RefinedLabelsRead(
+                area_id=v.area_id,
+                version=v.version,
+                frames_refined=int(v.files[name].get("frames_refined", 0)),
+                url=f"/v1/areas/{v.area_id}/maps/{v.version}/{name}",
+            )
+            for v in found.refined
+        ],
+        labels_source="map" if found.refined else "gps",
+    )
 
 
 def upload_read(upload: Upload) -> UploadRead:

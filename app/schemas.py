@@ -120,6 +120,32 @@ class DriveRead(BaseModel):
     updated_at: datetime
 
 
+class AnnotationFileRead(BaseModel):
+    name: str = Field(description="Fetch at /v1/drives/{id}/annotation/{name}.")
+    size_bytes: int
+    sha256: str
+    media_type: str
+
+
+class RefinedLabelsRead(BaseModel):
+    area_id: str
+    version: int
+    frames_refined: int = Field(description="Labelled frames whose position the map moved.")
+    url: str
+
+
+class DriveAnnotationRead(BaseModel):
+    drive_id: str
+    job_id: str
+    summary: dict[str, Any] = Field(description="The drive's `annotation`: counts and offsets.")
+    files: list[AnnotationFileRead]
+    refined_labels: list[RefinedLabelsRead] = Field(
+        description="Active map versions holding this drive's current labels refined against "
+        "the map (slow GPS error taken off), the one /labels serves first."
+    )
+    labels_source: str = Field(description="What GET /v1/drives/{id}/labels serves: gps | map.")
+
+
 class DrivePage(BaseModel):
     items: list[DriveRead]
     next_cursor: str | None = Field(description="Pass as `cursor` for the next page; null at end.")

@@ -500,7 +500,13 @@ def _refine_drive_labels(
         arrays: dict[str, Any] = out
         np.savez_compressed(buf, **arrays)
         name = refined_labels_name(drive.drive_id)
-        files[name] = _version_file(ctx, name, buf.getvalue(), NPZ_MEDIA_TYPE)
+        files[name] = {
+            **_version_file(ctx, name, buf.getvalue(), NPZ_MEDIA_TYPE),
+            # Which labels were refined: GET /v1/drives/{id}/labels serves these only while
+            # they are still the drive's labels (a re-annotation makes them stale).
+            "source_sha256": drive.labels_sha256,
+            "frames_refined": int(moved.sum()),
+        }
         drives += 1
         frames += int(labels["state_valid"].sum())
         refined += int(moved.sum())

@@ -1,17 +1,27 @@
 """/v1/drives: a phone creates a drive, then uploads its files; admins list and delete."""
 
+import dataclasses
 from datetime import UTC, datetime
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response
 from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import selectinload
 
 from app.deps import AdminAuth, DeviceAuth, SessionDep, SettingsDep, StorageDep
-from app.drives import decode_cursor, delete_drive, drive_read, encode_cursor, get_drive
+from app.drives import (
+    annotation_read,
+    decode_cursor,
+    delete_drive,
+    drive_read,
+    encode_cursor,
+    get_annotation,
+    get_drive,
+    media_type,
+)
 from app.errors import Problem
 from app.models import Drive, DriveState
-from app.schemas import DriveCreate, DrivePage, DriveRead
+from app.schemas import DriveAnnotationRead, DriveCreate, DrivePage, DriveRead
 
 router = APIRouter(prefix="/v1/drives", tags=["drives"])
 
@@ -101,6 +111,80 @@ def list_drives(
 @router.get("/{drive_id}", response_model=DriveRead, summary="A drive with its files and uploads")
 def read_drive(drive_id: str, principal: DeviceAuth, session: SessionDep) -> DriveRead:
     return drive_read(get_drive(session, principal.fleet_id, drive_id))
+
+
+@router.get(
+    "/{drive_id}/annotation",
+    response_model=DriveAnnotationRead,
+    summary="A drive's annotation: its files and the map versions that refined its labels",
+)
+def read_annotation(
+    drive_id: str, principal: DeviceAuth, session: SessionDep
+) -> DriveAnnotationRead:
+    drive = get_drive(session, principal.fleet_id, drive_id)
+    return annotation_read(drive, get_annotation(session, drive))
+
+
+# Artifacts are content-addressed and a name is never rewritten within one annotation.
+IMMUTABLE = "max-age=31536000, immutable"
+
+
+@router.get(
+    "/{drive_id}/annotation/{name:path}",
+    summary="One annotation file: labels.npz, report.json, annotation.png, frames/...",
+    responses={200: {"content": {"application/octet-stream": {}, "image/png": {}}}},
+)
+def read_annotation_file(
+    drive_id: str, name: str, principal: DeviceAuth, session: SessionDep, storage: StorageDep
+) -> Response:
+    drive = get_drive(session, principal.fleet_id, drive_id)
+    found = get_annotation(session, drive)
+    artifact = found.artifacts.get(name)
+    if artifact is None:
+        raise Problem(
+            404,
+            "annotation_file_not_found",
+            f"Drive {drive_id!r}'s annotation has no file {name!r}.",
+            fix=f"List its files with GET /v1/drives/{drive_id}/annotation.",
+            field="name",
+        )
+    return Response(
+        storage.get_bytes(artifact.storage_key),
+        media_type=media_type(name),
+        headers={"ETag": f'"{artifact.sha256}"', "Cache-Control": IMMUTABLE},
+    )
+
+
+@router.get(
+    "/{drive_id}/labels",
+    summary="The drive's frame labels (.npz): refined against the active map when one did",
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+def read_labels(
+    drive_id: str,
+    principal: DeviceAuth,
+    session: SessionDep,
+    storage: StorageDep,
+    source: Annotated[
+        Literal["best", "gps"],
+        Query(
+            description="best: map-refined when an active map version refined them; gps: "
+            "the annotation's own GPS-only labels"
+        ),
+    ] = "best",
+) -> Response:
+    drive = get_drive(session, principal.fleet_id, drive_id)
+    found = get_annotation(session, drive)
+    if source == "gps":
+        found = dataclasses.replace(found, refined=[])
+    key, sha256, version = found.best_labels
+    served = "gps" if version is None else f"map; area={version.area_id}; version={version.version}"
+    return Response(
+        storage.get_bytes(key),
+        media_type="application/octet-stream",
+        # Not immutable: the next active map version refines them anew.
+        headers={"ETag": f'"{sha256}"', "Navloc-Labels-Source": served},
+    )
 
 
 @router.delete("/{drive_id}", status_code=204, summary="Delete a drive and its unshared blobs")

@@ -207,6 +207,7 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     assert refined["drives"] == len(drive_ids)
     assert refined["frames_refined"] >= 0.9 * refined["frames"] > 0
     _assert_labels_refined(http, driver, area_id, drive_ids)
+    _assert_drive_labels(http, keys, drive_ids[0], (area_id, 1))
     assert version["stats"]["join_max_gap_m"] <= 0.05
     base = f"/v1/areas/{area_id}/maps/1"
     doc = http.get(f"{base}/map.json", headers=driver)
@@ -278,6 +279,7 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     ]
     doc2 = http.get(f"/v1/areas/{area_id}/maps/2/map.json", headers=driver).json()
     assert {n["id"] for n in doc2["nodes"]} == {n["node_id"] for n in accepted}
+    _assert_drive_labels(http, keys, drive_ids[1], (area_id, 2))
 
     # Back to version 1, by hand: one active version at a time.
     back = http.post(f"/v1/areas/{area_id}/maps/1/activate", headers=admin)
@@ -287,6 +289,58 @@ def test_map_from_proposed_nodes_then_admin_nodes(
         actives = session.query(MapVersion).filter(MapVersion.active.is_(True)).all()
         assert [(v.area_id, v.version) for v in actives] == [(area_id, 1)]
     engine.dispose()
+    _assert_drive_labels(http, keys, drive_ids[1], (area_id, 1))
+
+    # Re-annotated (other labels): the active version's refined labels are stale, so the
+    # drive's labels are its new GPS-only ones until a build refines those.
+    started = datetime(2026, 5, 1, 8, 1, tzinfo=UTC).timestamp()
+    _mark_annotated(settings, drive_ids[1], gps_track(ROUTES[1], 101, started))
+    _assert_drive_labels(http, keys, drive_ids[1], None)
+    fourth = _build(http, keys, area_id)
+    assert fourth["status"] == "succeeded" and fourth["result"]["version"] == 3
+    _assert_drive_labels(http, keys, drive_ids[1], (area_id, 3))
+
+
+def _assert_drive_labels(
+    http: httpx.Client, keys: FleetKeys, drive_id: str, refined_by: tuple[str, int] | None
+) -> None:
+    """GET /v1/drives/{id}/labels serves the active version's refined labels of the drive
+    (refined_by: area, version) or, with none, the annotation's own; both stay reachable."""
+    device = keys.headers()
+    found = http.get(f"/v1/drives/{drive_id}/annotation", headers=device)
+    assert found.status_code == 200, found.text
+    body = found.json()
+    assert [f["name"] for f in body["files"]] == [LABELS, REPORT]
+    own = http.get(f"/v1/drives/{drive_id}/annotation/{LABELS}", headers=device)
+    assert own.status_code == 200
+    assert hashlib.sha256(own.content).hexdigest() == body["files"][0]["sha256"]
+    report = http.get(f"/v1/drives/{drive_id}/annotation/{REPORT}", headers=device)
+    assert report.headers["content-type"] == "application/json" and "local_frame" in report.json()
+    tus.assert_problem(
+        http.get(f"/v1/drives/{drive_id}/annotation/nope.npz", headers=device),
+        404,
+        "annotation_file_not_found",
+        "name",
+    )
+    served = http.get(f"/v1/drives/{drive_id}/labels", headers=device)
+    assert served.status_code == 200
+    gps = http.get(f"/v1/drives/{drive_id}/labels", params={"source": "gps"}, headers=device)
+    assert gps.headers["navloc-labels-source"] == "gps" and gps.content == own.content
+    if refined_by is None:
+        assert body["labels_source"] == "gps" and body["refined_labels"] == []
+        assert served.headers["navloc-labels-source"] == "gps"
+        assert served.content == own.content
+        return
+    area_id, version = refined_by
+    assert body["labels_source"] == "map"
+    [refined] = body["refined_labels"]
+    assert (refined["area_id"], refined["version"]) == refined_by
+    assert refined["frames_refined"] > 0
+    assert served.headers["navloc-labels-source"] == f"map; area={area_id}; version={version}"
+    assert served.content == http.get(refined["url"], headers=keys.headers("driver")).content
+    assert served.content != own.content
+    with np.load(io.BytesIO(served.content)) as npz:
+        assert int(npz["map_refined"].sum()) == refined["frames_refined"]
 
 
 def _labels_rms_m(labels: dict[str, np.ndarray], route: list[str]) -> float:
@@ -347,6 +401,20 @@ def test_map_api_refuses_bad_input(stack: tuple[httpx.Client, FleetKeys, Setting
         409,
         "area_exists",
         "name",
+    )
+    drive = http.post("/v1/drives", json=drive_body(), headers=keys.headers()).json()
+    for path in ("annotation", "labels", "annotation/labels.npz"):
+        tus.assert_problem(
+            http.get(f"/v1/drives/{drive['id']}/{path}", headers=keys.headers()),
+            409,
+            "drive_not_annotated",
+            "drive_id",
+        )
+    tus.assert_problem(
+        http.get(f"/v1/drives/{drive['id']}/labels?source=best-ish", headers=keys.headers()),
+        422,
+        "invalid_request",
+        "query.source",
     )
     route = f"/v1/areas/{area_id}/route"
     query = {"from": "60.17,24.94", "heading": 0, "to": "n1"}

@@ -2,6 +2,7 @@
 
 import base64
 import hashlib
+import re
 import uuid
 from typing import Any
 
@@ -105,7 +106,7 @@ QUERIES: dict[tuple[str, str], dict[str, str]] = {
 def _call(
     http: httpx.Client, method: str, path: str, params: dict[str, str], key: str | None
 ) -> httpx.Response:
-    url = path.format(**params)
+    url = re.sub(r"\{(\w+):\w+\}", r"{\1}", path).format(**params)  # {name:path} -> {name}
     headers: dict[str, str] = {**TUS, "Upload-Offset": "0"}
     if key:
         headers["Authorization"] = f"Bearer {key}"
