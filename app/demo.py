@@ -323,6 +323,14 @@ def _print_map(
         f"{refined.get('frames_refined', 0)} of {refined.get('frames', 0)} labelled frames moved "
         f"by {refined.get('shift_rms_m', 0.0):.2f} m RMS (each drive's slow GPS error)"
     )
+    sources = [
+        api(base_url, keys[Role.device], "GET", f"/v1/drives/{d}/annotation")["labels_source"]
+        for d in version["drive_ids"]
+    ]
+    console.print(
+        f"GET /v1/drives/{{id}}/labels serves the map-refined labels of "
+        f"{sources.count('map')} of {len(sources)} drives"
+    )
     doc = api(
         base_url,
         keys[Role.driver],
