@@ -33,6 +33,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+# The cached worlds are pickles of bench.map_world.World, also when other benches made them.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 from ml.annotate import AnnotateConfig, smooth_track
 from ml.geo import LocalFrame
 from ml.gps import parse_gps

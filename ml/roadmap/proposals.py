@@ -29,6 +29,14 @@ Method, all vectorised over samples:
    the straight samples of its events' passes, leg_near_m to leg_far_m from each event):
    events sit where traffic parts, past the centre on the roads driven out of a junction and
    before it on those driven in, pulled towards the busiest turns.
+7. ``realign_rounds`` times: every pass's slow GPS error is estimated against the roads
+   between these nodes (ml.roadmap.segments.align_passes, as the map build does) and taken
+   off, and 1-6 run again on the aligned passes. A pass whose slow error carries it 5-10 m
+   off its road for a minute looks like a parting to every pass it leaves; aligned, it no
+   longer does, and the passes of each road are tighter where they really part (drive world,
+   20 drives of 10 min, seeds 2026 / 7 / 11, branching nodes with a proposal within 10 m of
+   the junction, its road ends' mean or a member OSM junction: 85 / 100 / 77 % -> 92 / 100 /
+   92 %, spurious proposals 0 / 2 / 2 -> 0 / 0 / 0; a second round measured mixed).
 
 A crossing where no pass ever turns has no branch or merge and is not found (nor is it
 needed: build_map then keeps the two roads through it). Crossings of strands with different
@@ -50,7 +58,8 @@ from scipy.sparse import coo_matrix  # type: ignore[import-untyped]
 from scipy.sparse.csgraph import connected_components  # type: ignore[import-untyped]
 from scipy.spatial import cKDTree  # type: ignore[import-untyped]
 
-from ml.roadmap.graph import Intersection
+from ml.roadmap.graph import Intersection, NodeIndex
+from ml.roadmap.segments import MapBuildConfig, align_passes
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -91,6 +100,7 @@ class ProposalConfig:
     axis_prior_share: float = 0.05  # weight kept on the mode: this share of the axes' ...
     axis_prior_min: float = 8.0  # ... and at least this many samples' worth
     max_axis_shift_m: float = 15.0  # the refined centre moves at most this far from the mode
+    realign_rounds: int = 1  # propose again on the passes aligned to these nodes' roads (7.)
 
     def __post_init__(self) -> None:
         positive = (
@@ -119,6 +129,8 @@ class ProposalConfig:
             raise ValueError("look_m must be >= 2 steps and window_m >= 1 step")
         if self.min_revisit_m < self.look_m:
             raise ValueError("min_revisit_m must be >= look_m")
+        if self.realign_rounds < 0:
+            raise ValueError("realign_rounds must be >= 0")
         if self.anchor_every < 1 or self.mean_shift_iterations < 1 or self.max_partners < 1:
             raise ValueError("anchor_every, max_partners, mean_shift_iterations must be >= 1")
         if self.min_events < 1 or self.min_tracks < 1 or self.min_company < 0:
@@ -543,14 +555,27 @@ def _nodes_from_events(events: _Events, config: ProposalConfig) -> list[Intersec
 
 
 def propose_nodes(
-    tracks_xy_m: Sequence[FloatArray], config: ProposalConfig = ProposalConfig()
+    tracks_xy_m: Sequence[FloatArray],
+    config: ProposalConfig = ProposalConfig(),
+    build: MapBuildConfig | None = None,
 ) -> list[Intersection]:
     """Dense smoothed tracks (each (N, 2), local frame, ~1 m apart) -> proposed nodes.
 
-    Deterministic for the same tracks and config; ids "p0", "p1", ... follow the centres'
-    x, then y. Overlapping discs are left as they are: NodeIndex.build merges them, as it
-    does for admin-given nodes.
+    `build` is the map build's configuration, whose pass alignment the realign rounds use
+    (step 7 of the module comment). Deterministic for the same tracks and configs; ids "p0",
+    "p1", ... follow the centres' x, then y. Overlapping discs are left as they are:
+    NodeIndex.build merges them, as it does for admin-given nodes.
     """
+    nodes = _propose_once(tracks_xy_m, config)
+    for _ in range(config.realign_rounds):
+        if not nodes:
+            break
+        aligned, _ = align_passes(tracks_xy_m, NodeIndex.build(nodes), build or MapBuildConfig())
+        nodes = _propose_once(aligned, config)
+    return nodes
+
+
+def _propose_once(tracks_xy_m: Sequence[FloatArray], config: ProposalConfig) -> list[Intersection]:
     s = _samples(tracks_xy_m, config)
     if s.xy_m.shape[0] == 0:
         return []

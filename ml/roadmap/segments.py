@@ -540,6 +540,8 @@ def align_passes(
         prior, obs = _Rows(), _Rows()
         _prior_rows(prior, knots, err, config)
         n_unknowns = _observation_rows(prior, obs, knots, buckets, segments, config)
+        if obs.n_rows == 0:  # no segment between two nodes: nothing to align against
+            break
         x = _robust_solve(prior, obs, n_unknowns, _ROBUST_ROUNDS)
         err = err + np.stack((x[: knots.n], x[knots.n : 2 * knots.n]), axis=1)
         corrected = [t - _track_error_m(knots, err, i, t.shape[0]) for i, t in enumerate(tracks)]

@@ -11,7 +11,7 @@ import pytest
 
 from ml.roadmap.graph import Intersection, NodeIndex
 from ml.roadmap.proposals import ProposalConfig, match_node_ids, propose_nodes
-from ml.roadmap.segments import MapBuildConfig, build_map
+from ml.roadmap.segments import MapBuildConfig, align_passes, build_map
 from tests.ml.roadmap.crossroads import ROUTES, drive, nodes
 
 GPS_SIGMA_M = 2.0  # smoothed phone GPS: ~2-3 m off the lane, slowly varying
@@ -96,6 +96,37 @@ def test_two_junctions_are_told_apart() -> None:
     assert len(out) == 2, centres
     assert np.linalg.norm(centres[0]) < 6.0
     assert np.linalg.norm(centres[1] - east) < 6.0
+
+
+def test_realign_round_proposes_again_on_aligned_passes() -> None:
+    # The two junctions of the test above, each pass also off by a slow error of its own
+    # (constant over its 600 m, sigma 3 m per axis): the realign round aligns the passes
+    # to the roads between the first proposals and proposes again on them. (Its gain is
+    # measured on the drive world, bench/map_nodes.py; here it must keep the two nodes.)
+    rng = np.random.default_rng(3)
+    ways = [
+        [(-200.0, -1.5), (1.5, -1.5), (1.5, 200.0)],
+        [(-200.0, -1.5), (121.5, -1.5), (121.5, 200.0)],
+        [(-200.0, -1.5), (118.5, -1.5), (118.5, -200.0)],
+        [(-200.0, -1.5), (400.0, -1.5)],
+    ]
+    tracks = []
+    for _ in range(5):
+        for way in ways:
+            dense = _polyline(np.array(way), 0.5)
+            tracks.append(dense + _gps_error(dense.shape[0], rng) + rng.normal(0.0, 3.0, 2))
+    once = dataclasses.replace(ProposalConfig(), realign_rounds=0)
+    first = propose_nodes(tracks, once)
+    aligned, _ = align_passes(tracks, NodeIndex.build(first), MapBuildConfig())
+    out = propose_nodes(tracks)
+    assert out == propose_nodes(aligned, once)
+    assert [n.node_id for n in out] == ["p0", "p1"]
+    centres = np.array([[n.x_m, n.y_m] for n in out])
+    assert np.linalg.norm(centres[0]) < 6.0
+    assert np.linalg.norm(centres[1] - [120.0, 0.0]) < 6.0
+    # Without alignment (align_iterations 0) the round changes nothing.
+    still = propose_nodes(tracks, ProposalConfig(), MapBuildConfig(align_iterations=0))
+    assert still == first
 
 
 def _polyline(corners: np.ndarray, step_m: float) -> np.ndarray:
@@ -191,6 +222,8 @@ def test_config_validates() -> None:
         ProposalConfig(leg_near_m=20.0, leg_far_m=15.0)
     with pytest.raises(ValueError):
         ProposalConfig(axis_prior_share=0.0)
+    with pytest.raises(ValueError):
+        ProposalConfig(realign_rounds=-1)
     assert dataclasses.replace(ProposalConfig(), cluster_m=9.0).cluster_m == 9.0
 
 
