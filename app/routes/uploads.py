@@ -283,8 +283,10 @@ async def patch_upload(
 ) -> Response:
     check_tus_resumable(tus_resumable)
     if not _is_offset_stream(content_type):
+        # tus 1.0.0 says SHOULD 415; tusd, the reference server, answers 400
+        # (ERR_INVALID_CONTENT_TYPE), and tus clients treat the two alike.
         raise Problem(
-            415,
+            400,
             "wrong_content_type",
             f"PATCH needs Content-Type {OFFSET_CONTENT_TYPE}, not {content_type!r}.",
             fix=f"Send the raw bytes with Content-Type: {OFFSET_CONTENT_TYPE} (no multipart).",

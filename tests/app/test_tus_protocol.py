@@ -458,11 +458,11 @@ def test_body_longer_than_upload_length_is_413(
 @pytest.mark.parametrize(
     "content_type", [None, "application/octet-stream", "text/plain", "multipart/form-data"]
 )
-def test_patch_with_a_wrong_content_type_is_415(
+def test_patch_with_a_wrong_content_type_is_400(
     tus: Tus, receiving: str, partial: Callable[[str], Path], content_type: str | None
 ) -> None:
     resp = tus.patch(receiving, 100, DATA[100:200], content_type=content_type)
-    assert_problem(resp, 415, "wrong_content_type", "Content-Type")
+    assert_problem(resp, 400, "wrong_content_type", "Content-Type")
     assert_unchanged(tus, receiving, partial, 100)
 
 
