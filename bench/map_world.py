@@ -60,6 +60,7 @@ SAMPLE_DT_S = 0.1  # smoothed tracks are sampled densely: ~1 m apart at town spe
 # Smoothed GPS is ~2-3 m off the lane (sigma 4 m fixes); a smaller disc is missed by passes
 # through it and the two roads either side fuse into one false road.
 MIN_RADIUS_M = 10.0
+MIN_TRAVERSALS = 3  # issue 6's targets hold for segments driven at least this often
 GPS_MARGIN_M = 5.0  # added to the paved extent, for the same reason
 
 
@@ -192,8 +193,9 @@ def score(
     }  # fmt: skip
 
 
-def lane_distance_m(road_map: RoadMap, world: World) -> FloatArray:
-    """Distance of every 1 m sample of every road segment to the lane the car drove there.
+def lane_distance_m(road_map: RoadMap, world: World, min_traversals: int = 1) -> FloatArray:
+    """Distance of every 1 m sample of every road segment driven >= min_traversals times to
+    the lane the car drove there.
 
     The truth of a directed segment is the driven lane: the true poses, taken only where their
     heading is within 45 deg of the segment's (so the opposite direction never counts). Not
@@ -208,6 +210,8 @@ def lane_distance_m(road_map: RoadMap, world: World) -> FloatArray:
     tree = cKDTree(pts)
     out = []
     for r in road_map.roads():
+        if road_map.segments[r].n_traversals < min_traversals:
+            continue
         d, xy = road_map.samples(r)
         tangent = road_map.segments[r].tangent(d)
         dist, idx = tree.query(xy, k=32)
@@ -407,8 +411,11 @@ def _score_row(
             f" {s['topo_p']:.3f}/{s['topo_r']:.3f}/{s['topo_f1']:.3f}"
             f" {s['cand_to_gt_mean_m']:5.2f}/{s['cand_to_gt_p95_m']:5.2f}"
         )
-    lane = lane_distance_m(road_map, world)
-    return row + f" | {lane.mean():5.2f}/{np.percentile(lane, 95):5.2f}"
+    row += " |"
+    for min_traversals in (1, MIN_TRAVERSALS):
+        lane = lane_distance_m(road_map, world, min_traversals)
+        row += f" {lane.mean():5.2f}/{np.percentile(lane, 95):5.2f}"
+    return row
 
 
 def main() -> int:
@@ -462,7 +469,7 @@ def main() -> int:
     print(f"{'stage':<22} {'gap max':>7} {'kink max':>7} |"
           f" {'cut: GEO P/R/F1':<17} {'TOPO P/R/F1':<17} {'->gt m/p95':<11} |"
           f" {'driven: GEO P/R/F1':<17} {'TOPO P/R/F1':<17} {'->gt m/p95':<11} |"
-          f" lane m/p95")  # fmt: skip
+          f" lane m/p95  >=3 m/p95")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = Path(tmp_dir)
         driven = driven_truth(world.centreline, world, tmp / "driven.geojson")
@@ -470,7 +477,8 @@ def main() -> int:
         for name, segs in stages.items():
             print(_score_row(name, RoadMap(nodes, segs, config.sample_step_m), world, truths, tmp))
         print(_score_row("oracle (true poses)", oracle, world, truths, tmp))
-    print("lane: directed road segments -> the lane driven (true poses, same direction)")
+    print("lane: directed road segments -> the lane driven (true poses, same direction); all"
+          f" roads, and those driven >= {MIN_TRAVERSALS} times (issue 6's condition)")  # fmt: skip
     final = RoadMap(nodes, stages["aligned + pinned"], config.sample_step_m)
     pa = projection_accuracy(final, world, config)
     print(
