@@ -12,7 +12,7 @@ proposed from the tracks, exactly as the map.build job does (sampled_passes -> c
 Printed per label set: raw fix error RMS, label position RMS and its ratio to raw (issue 5:
 <= 0.6), median heading error, ADE of the 7 s future vs the true future, MAE of the 7
 per-second speeds, and the share of frames refined. Figures are over all drives' frames.
-Measured (seeds 2026 / 7 / 11): ratio 0.66 / 0.61 / 0.65 GPS only -> 0.51 / 0.47 / 0.45
+Measured (seeds 2026 / 7 / 11): ratio 0.66 / 0.61 / 0.65 GPS only -> 0.51 / 0.46 / 0.46
 refined on proposed nodes, 0.55 / 0.52 / 0.46 on the true nodes; heading and futures are
 unchanged by design (ml/roadmap/refine.py).
 """

@@ -6,8 +6,8 @@ fixes'). The map build sees every drive at once: align_passes (ml.roadmap.segmen
 estimates each pass's slow error as the part of its lateral residuals that all the segments
 it crosses share, where many other drives pin the road. Taking that estimate off the labels
 is the multi-drive consensus a single drive lacks (the drive world, 20 drives of 10 min,
-seeds 2026 / 7 / 11: label position RMS 0.66 / 0.61 / 0.65 x the raw fixes' -> 0.51 / 0.47 /
-0.45 on proposed nodes, 0.55 / 0.52 / 0.46 on the true nodes; bench/annotate_refine.py).
+seeds 2026 / 7 / 11: label position RMS 0.66 / 0.61 / 0.65 x the raw fixes' -> 0.51 / 0.46 /
+0.46 on proposed nodes, 0.55 / 0.52 / 0.46 on the true nodes; bench/annotate_refine.py).
 
 The estimate is a time series per drive, on the GPS clock, in the area's frame: err(t), with
 truth = smoothed - err. Labels keep their own frame (the drive's); positions move through
