@@ -16,9 +16,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial import cKDTree  # type: ignore[import-untyped]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -112,6 +115,11 @@ def _enclose(group: list[Intersection]) -> Intersection:
     return Intersection(group[0].node_id, cx, cy, r)
 
 
+# Candidates beyond the k asked for in NodeIndex.nearest_rims: enough that the exactness check
+# almost always settles it (radii differ, so the nearest rim need not be the nearest centre).
+_EXTRA_CANDIDATES = 8
+
+
 @dataclass(frozen=True, eq=False)
 class NodeIndex:
     """Vectorised point-in-node lookup over merged, non-overlapping discs."""
@@ -126,13 +134,17 @@ class NodeIndex:
     def build(cls, nodes: list[Intersection]) -> NodeIndex:
         return cls(tuple(merge_intersections(nodes)))
 
-    @property
+    @cached_property
     def centres_m(self) -> FloatArray:
         return np.array([[n.x_m, n.y_m] for n in self.nodes], dtype=np.float64)
 
-    @property
+    @cached_property
     def radii_m(self) -> FloatArray:
         return np.array([n.radius_m for n in self.nodes], dtype=np.float64)
+
+    @cached_property
+    def _centre_tree(self) -> Any:
+        return cKDTree(self.centres_m)
 
     def ids(self) -> list[str]:
         return [n.node_id for n in self.nodes]
@@ -143,15 +155,41 @@ class NodeIndex:
                 return n
         raise KeyError(node_id)
 
+    def nearest_rims(self, xy_m: FloatArray, k: int) -> tuple[IntArray, FloatArray]:
+        """(N, 2) points -> the min(k, nodes) nodes whose rims are nearest each point, nearest
+        first (N, k), and each distance beyond that rim (N, k): |p - c| - r, < 0 inside.
+
+        Exact, without the (points x nodes) distance table (millions of samples times hundreds
+        of nodes on a city's traces): the few nodes nearest by centre are candidates, and any
+        other lies at least the farthest candidate's centre distance minus the largest radius
+        beyond its rim; the rare point where that does not settle it is compared with all.
+        """
+        p = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        n_nodes = len(self.nodes)
+        k = min(k, n_nodes)
+        m = min(n_nodes, k + _EXTRA_CANDIDATES)
+        if p.shape[0] == 0:
+            return np.zeros((0, k), dtype=np.int64), np.zeros((0, k))
+        dist, idx = self._centre_tree.query(p, m)
+        dist, idx = dist.reshape(-1, m), idx.reshape(-1, m).astype(np.int64)
+        gap = dist - self.radii_m[idx]
+        order = np.argsort(gap, axis=1, kind="stable")[:, :k]
+        idx, gap = np.take_along_axis(idx, order, 1), np.take_along_axis(gap, order, 1)
+        if m < n_nodes:
+            unsure = np.flatnonzero(gap[:, -1] > dist[:, -1] - float(self.radii_m.max()))
+            for chunk in np.array_split(unsure, max(unsure.size // 4096, 1)):
+                every = np.linalg.norm(p[chunk, None] - self.centres_m[None], axis=2) - self.radii_m
+                best = np.argsort(every, axis=1, kind="stable")[:, :k]
+                idx[chunk], gap[chunk] = best, np.take_along_axis(every, best, 1)
+        return idx, gap
+
     def signed_depth_m(self, xy_m: FloatArray) -> tuple[IntArray, FloatArray]:
         """(N, 2) points -> nearest-boundary node index (N,) and distance beyond its rim (N,).
 
         The second value is |p - c| - r of the node whose rim is closest: < 0 inside.
         """
-        p = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
-        d = np.linalg.norm(p[:, None, :] - self.centres_m[None, :, :], axis=2) - self.radii_m
-        k = np.argmin(d, axis=1)
-        return k.astype(np.int64), d[np.arange(p.shape[0]), k]
+        idx, gap = self.nearest_rims(xy_m, 1)
+        return idx[:, 0], gap[:, 0]
 
     def membership(self, xy_m: FloatArray) -> IntArray:
         """(N, 2) points -> index of the node containing each, -1 outside every node."""

@@ -191,13 +191,11 @@ def _track_pieces(
 
 def _grazes(p: Traversal, nodes: NodeIndex, graze_m: float) -> bool:
     """Whether a road pass comes within graze_m of the rim of a node it does not join."""
-    ids = nodes.ids()
-    other = np.array([i not in (p.node_before, p.node_after) for i in ids])
-    if not other.any():
-        return False
-    centres, radii = nodes.centres_m[other], nodes.radii_m[other]
-    gap = np.linalg.norm(p.xy_m[:, None, :] - centres[None, :, :], axis=2) - radii
-    return bool(gap.min() < graze_m)
+    # Of the three nearest rims at each sample, at least one is not of the two joined nodes.
+    idx, gap = nodes.nearest_rims(p.xy_m, 3)
+    ids = np.array(nodes.ids())
+    other = ~np.isin(ids[idx], (p.node_before, p.node_after))
+    return bool(np.any(gap[other] < graze_m))
 
 
 def _road_variants(

@@ -57,6 +57,34 @@ def test_node_membership() -> None:
     assert [idx.ids()[k] if k >= 0 else None for k in member] == ["C", None, "E"]
 
 
+def test_nearest_rims_match_the_full_distance_table() -> None:
+    # Many nodes (more than the tree's candidates) and very unequal radii: the nearest rim is
+    # often not the nearest centre's, which is what the exactness check must catch.
+    rng = np.random.default_rng(5)
+    centres = rng.uniform(-2000.0, 2000.0, (300, 2))
+    # A few 400 m discs: near their rims (4278 of these points) the nearest rims are not
+    # among the nearest centres the tree returns, and only the exactness check finds them.
+    big, wide = rng.random(300) < 0.03, rng.random(300) < 0.1
+    radii = np.select([big, wide], [400.0, 90.0], rng.uniform(8.0, 20.0, 300))
+    discs = [
+        Intersection(f"n{i}", x, y, r)
+        for i, ((x, y), r) in enumerate(zip(centres, radii, strict=True))
+    ]
+    idx = NodeIndex(tuple(discs))
+    points = rng.uniform(-2500.0, 2500.0, (20000, 2))
+    table = np.linalg.norm(points[:, None] - centres[None], axis=2) - radii
+    want = np.argsort(table, axis=1, kind="stable")[:, :3]
+    got_idx, got_gap = idx.nearest_rims(points, 3)
+    np.testing.assert_array_equal(got_idx, want)
+    np.testing.assert_allclose(got_gap, np.take_along_axis(table, want, 1), atol=1e-9)
+    k, depth = idx.signed_depth_m(points)
+    np.testing.assert_array_equal(k, want[:, 0])
+    np.testing.assert_allclose(depth, table[np.arange(len(points)), want[:, 0]], atol=1e-9)
+    assert idx.nearest_rims(points[:0], 3)[0].shape == (0, 3)
+    two = NodeIndex(idx.nodes[:2])  # fewer nodes than asked for: all of them
+    assert two.nearest_rims(points[:5], 3)[0].shape == (5, 2)
+
+
 # --------------------------------------------------------------------------- buckets
 
 
