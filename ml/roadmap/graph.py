@@ -118,6 +118,7 @@ def _enclose(group: list[Intersection]) -> Intersection:
 # Candidates beyond the k asked for in NodeIndex.nearest_rims: enough that the exactness check
 # almost always settles it (radii differ, so the nearest rim need not be the nearest centre).
 _EXTRA_CANDIDATES = 8
+_RIM_BLOCK = 1 << 14  # points per query block (bounds the all-nodes fallback too)
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,11 +166,17 @@ class NodeIndex:
         beyond its rim; the rare point where that does not settle it is compared with all.
         """
         p = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        k = min(k, len(self.nodes))
+        idx, gap = np.zeros((p.shape[0], k), dtype=np.int64), np.zeros((p.shape[0], k))
+        for lo in range(0, p.shape[0], _RIM_BLOCK):  # blocks bound the candidates' memory
+            idx[lo : lo + _RIM_BLOCK], gap[lo : lo + _RIM_BLOCK] = self._rims(
+                p[lo : lo + _RIM_BLOCK], k
+            )
+        return idx, gap
+
+    def _rims(self, p: FloatArray, k: int) -> tuple[IntArray, FloatArray]:
         n_nodes = len(self.nodes)
-        k = min(k, n_nodes)
         m = min(n_nodes, k + _EXTRA_CANDIDATES)
-        if p.shape[0] == 0:
-            return np.zeros((0, k), dtype=np.int64), np.zeros((0, k))
         dist, idx = self._centre_tree.query(p, m)
         dist, idx = dist.reshape(-1, m), idx.reshape(-1, m).astype(np.int64)
         gap = dist - self.radii_m[idx]
@@ -177,10 +184,9 @@ class NodeIndex:
         idx, gap = np.take_along_axis(idx, order, 1), np.take_along_axis(gap, order, 1)
         if m < n_nodes:
             unsure = np.flatnonzero(gap[:, -1] > dist[:, -1] - float(self.radii_m.max()))
-            for chunk in np.array_split(unsure, max(unsure.size // 4096, 1)):
-                every = np.linalg.norm(p[chunk, None] - self.centres_m[None], axis=2) - self.radii_m
-                best = np.argsort(every, axis=1, kind="stable")[:, :k]
-                idx[chunk], gap[chunk] = best, np.take_along_axis(every, best, 1)
+            every = np.linalg.norm(p[unsure, None] - self.centres_m[None], axis=2) - self.radii_m
+            best = np.argsort(every, axis=1, kind="stable")[:, :k]
+            idx[unsure], gap[unsure] = best, np.take_along_axis(every, best, 1)
         return idx, gap
 
     def signed_depth_m(self, xy_m: FloatArray) -> tuple[IntArray, FloatArray]:

@@ -34,6 +34,7 @@ from ml.poly import Poly, fit_poly
 from ml.roadmap.graph import NodeIndex, RoadId, SegmentId, TurnId
 
 FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -189,13 +190,21 @@ def _track_pieces(
     return pieces
 
 
-def _grazes(p: Traversal, nodes: NodeIndex, graze_m: float) -> bool:
-    """Whether a road pass comes within graze_m of the rim of a node it does not join."""
-    # Of the three nearest rims at each sample, at least one is not of the two joined nodes.
-    idx, gap = nodes.nearest_rims(p.xy_m, 3)
-    ids = np.array(nodes.ids())
-    other = ~np.isin(ids[idx], (p.node_before, p.node_after))
-    return bool(np.any(gap[other] < graze_m))
+def _grazing(roads: list[Traversal], nodes: NodeIndex, graze_m: float) -> BoolArray:
+    """Which road passes come within graze_m of the rim of a node they do not join."""
+    if not roads:
+        return np.zeros(0, dtype=bool)
+    # One rim query over every pass's samples; of the three nearest rims at a sample, at
+    # least one is not of the two nodes the pass joins.
+    idx, gap = nodes.nearest_rims(np.concatenate([p.xy_m for p in roads]), 3)
+    position = {node_id: k for k, node_id in enumerate(nodes.ids())}
+    ends = np.array(
+        [[position.get(p.node_before, -1), position.get(p.node_after, -1)] for p in roads]
+    )
+    owner = np.repeat(np.arange(len(roads)), [p.xy_m.shape[0] for p in roads])
+    joined = (idx == ends[owner, :1]) | (idx == ends[owner, 1:])
+    close = np.any((gap < graze_m) & ~joined, axis=1)
+    return np.bincount(owner, close, minlength=len(roads)) > 0
 
 
 def _road_variants(
@@ -210,19 +219,20 @@ def _road_variants(
     sep_m = config.variant_sep_m
     centres: dict[tuple[str, str], list[FloatArray]] = {}
     out: dict[int, RoadId] = {}
-    for track in pieces:
-        for p in track:
-            if p.inside is not None or _grazes(p, nodes, config.graze_m):
-                continue
-            mid = np.array([np.interp(p.length_m / 2, p.d_m, p.xy_m[:, c]) for c in range(2)])
-            known = centres.setdefault((p.node_before, p.node_after), [])
-            dist = [float(np.hypot(*(mid - c))) for c in known]
-            if dist and min(dist) < sep_m:
-                variant = int(np.argmin(dist))
-            else:
-                variant = len(known)
-                known.append(mid)
-            out[id(p)] = RoadId(p.node_before, p.node_after, variant)
+    roads = [p for track in pieces for p in track if p.inside is None]
+    grazing = _grazing(roads, nodes, config.graze_m)
+    for p, grazes in zip(roads, grazing, strict=True):
+        if grazes:
+            continue
+        mid = np.array([np.interp(p.length_m / 2, p.d_m, p.xy_m[:, c]) for c in range(2)])
+        known = centres.setdefault((p.node_before, p.node_after), [])
+        dist = [float(np.hypot(*(mid - c))) for c in known]
+        if dist and min(dist) < sep_m:
+            variant = int(np.argmin(dist))
+        else:
+            variant = len(known)
+            known.append(mid)
+        out[id(p)] = RoadId(p.node_before, p.node_after, variant)
     return out
 
 

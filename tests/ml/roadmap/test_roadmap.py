@@ -88,6 +88,24 @@ def test_nearest_rims_match_the_full_distance_table() -> None:
 # --------------------------------------------------------------------------- buckets
 
 
+def test_a_pass_grazing_a_third_node_gets_no_road() -> None:
+    # A and B joined by straight passes at y = 0, 6 and 20 m; node G sits beside the road:
+    # its rim is 4 m from the first pass (within graze_m = 5), 10 m from the second, 2 m
+    # from the third (on the other side). Only the second is a road A -> B.
+    nodes_ab = NodeIndex.build(
+        [Intersection("A", 0.0, 0.0, 25.0), Intersection("B", 200.0, 0.0, 25.0)]
+        + [Intersection("G", 100.0, 11.0, 7.0)]
+    )
+    x = np.arange(-30.0, 230.0, 0.5)
+    passes = [np.stack((x, np.full_like(x, y)), axis=1) for y in (0.0, -6.0, 20.0)]
+    b = bucket_tracks(passes, nodes_ab, MapBuildConfig(graze_m=5.0))
+    assert [len(seq) for seq in b.sequences] == [0, 1, 0]
+    assert b.sequences[1] == [RoadId("A", "B")]
+    # With no grazing margin all three are roads (two of them variants apart).
+    loose = bucket_tracks(passes, nodes_ab, MapBuildConfig(graze_m=0.0))
+    assert [len(seq) for seq in loose.sequences] == [1, 1, 1]
+
+
 def test_buckets_hold_paper_segments(tracks: list[np.ndarray], config: MapBuildConfig) -> None:
     b = bucket_tracks(tracks, NodeIndex.build(nodes()), config)
     assert b.sequences[0] == [W_C, TurnId(W_C, C_E), C_E]
