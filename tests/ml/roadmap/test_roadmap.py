@@ -89,13 +89,11 @@ def test_nearest_rims_match_the_full_distance_table() -> None:
 
 
 def test_a_pass_grazing_a_third_node_gets_no_road() -> None:
-    # A and B joined by straight passes at y = 0, 6 and 20 m; node G sits beside the road:
+    # A and B joined by straight passes at y = 0, -6 and 20 m; node G sits beside the road:
     # its rim is 4 m from the first pass (within graze_m = 5), 10 m from the second, 2 m
     # from the third (on the other side). Only the second is a road A -> B.
-    nodes_ab = NodeIndex.build(
-        [Intersection("A", 0.0, 0.0, 25.0), Intersection("B", 200.0, 0.0, 25.0)]
-        + [Intersection("G", 100.0, 11.0, 7.0)]
-    )
+    ends = [Intersection("A", 0.0, 0.0, 25.0), Intersection("B", 200.0, 0.0, 25.0)]
+    nodes_ab = NodeIndex.build([*ends, Intersection("G", 100.0, 11.0, 7.0)])
     x = np.arange(-30.0, 230.0, 0.5)
     passes = [np.stack((x, np.full_like(x, y)), axis=1) for y in (0.0, -6.0, 20.0)]
     b = bucket_tracks(passes, nodes_ab, MapBuildConfig(graze_m=5.0))
