@@ -169,9 +169,8 @@ class NodeIndex:
         k = min(k, len(self.nodes))
         idx, gap = np.zeros((p.shape[0], k), dtype=np.int64), np.zeros((p.shape[0], k))
         for lo in range(0, p.shape[0], _RIM_BLOCK):  # blocks bound the candidates' memory
-            idx[lo : lo + _RIM_BLOCK], gap[lo : lo + _RIM_BLOCK] = self._rims(
-                p[lo : lo + _RIM_BLOCK], k
-            )
+            block = slice(lo, lo + _RIM_BLOCK)
+            idx[block], gap[block] = self._rims(p[block], k)
         return idx, gap
 
     def _rims(self, p: FloatArray, k: int) -> tuple[IntArray, FloatArray]:
