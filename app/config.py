@@ -63,6 +63,11 @@ class Settings(BaseSettings):
         default_factory=list, description="Browser origins allowed to call the API (tus-js-client)."
     )
     log_level: str = Field("info", description="Log level of the service.")
+    job_modules: list[str] = Field(
+        default_factory=list,
+        description="Extra modules a worker imports to register more job kinds (JSON list), "
+        "e.g. a plugin's handlers; the built-in kinds are always registered.",
+    )
     broker_url: str = Field(
         "",
         description="Celery broker: redis://..., amqp://...; empty means kombu's filesystem "

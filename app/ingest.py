@@ -12,7 +12,8 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.errors import Problem
-from app.jobs import HANDLERS, JobQueue, JobSpec
+from app.jobkinds import annotate_drive_spec
+from app.jobs import JobQueue
 from app.models import Blob, Drive, DriveFile, DriveState, FileKind, Upload, UploadState
 from app.storage import Storage, blob_key
 from ml.gps import GpsError, Track, parse_gps, sniff_gps_format, track_from_mp4, write_track_csv
@@ -142,28 +143,9 @@ def gps_summary(track: Track) -> dict[str, object]:
     }
 
 
-ANNOTATE_KIND = "annotate.drive"
-
-
 def _enqueue_annotation(session: Session, jobs: JobQueue, drive: Drive) -> None:
-    """The outbox: the job is recorded in the transaction that makes the drive `uploaded`.
-
-    Only once annotation is registered as a job kind (its own issue); keyed by drive and track
-    so a re-upload of the same data never annotates twice.
-    """
-    if ANNOTATE_KIND not in HANDLERS:
-        return
-    jobs.enqueue(
-        session,
-        JobSpec(
-            kind=ANNOTATE_KIND,
-            fleet_id=drive.fleet_id,
-            payload={"drive_id": drive.id},
-            idempotency_key=f"{ANNOTATE_KIND}:{drive.id}:{drive.track_sha256}",
-            drive_id=drive.id,
-            queue=HANDLERS[ANNOTATE_KIND].queue,
-        ),
-    )
+    """The outbox: the job is recorded in the transaction that makes the drive `uploaded`."""
+    jobs.enqueue(session, annotate_drive_spec(drive.fleet_id, drive.id, drive.track_sha256))
 
 
 def finalize_upload(

@@ -14,7 +14,6 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
 from starlette.routing import BaseRoute
 
-import app.tasks  # noqa: F401  (registers job kinds, so the API knows which exist)
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers

@@ -3,6 +3,7 @@
 Settings come from the environment, like the API's. Each worker also runs the sweeper.
 """
 
+import importlib
 import logging
 import threading
 from functools import cache
@@ -18,6 +19,8 @@ from app.storage import storage_from_settings
 
 log = logging.getLogger(__name__)
 settings = Settings()
+for _module in settings.job_modules:
+    importlib.import_module(_module)
 celery_app = make_celery(settings)
 _stop_sweeping = threading.Event()
 

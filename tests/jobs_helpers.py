@@ -46,6 +46,8 @@ FAST_ENV = {
     "NAVLOC_JOB_SWEEP_INTERVAL_S": str(SWEEP_S),
     "NAVLOC_JOB_REDISPATCH_AFTER_S": str(REDISPATCH_S),
     "NAVLOC_JOB_RETRY_BACKOFF_S": str(BACKOFF_S),
+    # The machinery's own test kinds (test.write, test.aggregate), kept out of production.
+    "NAVLOC_JOB_MODULES": '["tests.job_kinds"]',
 }
 FINISHED = {s.value for s in FINISHED_JOB_STATES}
 

@@ -8,6 +8,7 @@ from sqlalchemy import select
 from app import areas
 from app.deps import AdminAuth, DriverAuth, JobsDep, SessionDep, StorageDep
 from app.errors import Problem
+from app.jobkinds import map_build_spec
 from app.models import Area, MapVersion, NodeStatus
 from app.runtime import (
     MAP_DOCUMENT,
@@ -31,7 +32,6 @@ from app.schemas import (
     RouteRead,
     TurnCoverage,
 )
-from app.tasks import map_build_spec
 from ml.roadmap.planning import PlanConfig
 from ml.roadmap.routing import NoRouteError
 
