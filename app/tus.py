@@ -149,7 +149,8 @@ class Checksum:
     algorithm: str
     digest: bytes
 
-    def new_hasher(self) -> "hashlib._Hash":
+    def new_hasher(self) -> Any:
+        # hashlib's object type is private and renamed between typeshed releases.
         return hashlib.new(self.algorithm)
 
 
