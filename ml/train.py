@@ -20,7 +20,6 @@ global batch (batch_size x world size) and the data order from then on; it logs 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import math
@@ -324,15 +323,6 @@ def _wrap(model: nn.Module, env: DistEnv) -> nn.Module:
         return model
     device_ids = [env.device.index] if env.device.type == "cuda" else None
     return DistributedDataParallel(model, device_ids=device_ids)
-
-
-def weights_sha256(model: nn.Module) -> str:
-    """A hash of every parameter and buffer, by name: equal across ranks iff the weights are."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
 
 
 def dump_rank_weights(out_dir: Path, model: nn.Module, env: DistEnv) -> Path:
