@@ -319,10 +319,6 @@ class MapVersionRead(BaseModel):
         return sorted(files) if isinstance(files, dict) else files
 
 
-class MapBuildQueued(BaseModel):
-    job: JobRead
-
-
 class InstructionRead(BaseModel):
     node_id: str
     maneuver: Literal["left", "right", "straight", "u-turn"]
