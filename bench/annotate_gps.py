@@ -42,11 +42,9 @@ sys.path.insert(0, str(REPO_ROOT))
 
 from ml.annotate import (  # noqa: E402
     SMOOTHERS,
-    TRAJ_STEPS,
     AnnotateConfig,
     NoiseConfig,
     annotate_track,
-    traj_to_speed_steering,
 )
 from ml.geo import (  # noqa: E402
     LocalFrame,
@@ -54,7 +52,8 @@ from ml.geo import (  # noqa: E402
     heading_rad_to_bearing_deg,
     world_to_ego,
 )
-from ml.gps import Track  # noqa: E402
+from ml.track import Track  # noqa: E402
+from ml.trajectory import TRAJ_STEPS, traj_to_speed_steering  # noqa: E402
 
 FloatArray = npt.NDArray[np.float64]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"

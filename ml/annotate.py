@@ -10,9 +10,8 @@ Pipeline (issue 5, items 1, 2, 5), all in the track's :class:`~ml.geo.LocalFrame
 3. :func:`annotate_track` samples the smooth tracks at the caller's frame times (GPS
    clock) and derives the labels; frames outside every segment get NaN and a False mask.
 
-The single definition of per-second speed and steering (DESIGN.md, domain notes) is
-:func:`traj_to_speed_steering` / :func:`speed_steering_to_traj`; labels, baselines and
-metrics all use these two functions.
+The single definition of per-second speed and steering (DESIGN.md, domain notes) lives in
+:mod:`ml.trajectory`; the labels here use it, as do baselines and metrics.
 """
 
 from __future__ import annotations
@@ -25,8 +24,9 @@ import numpy as np
 import numpy.typing as npt
 
 from ml.geo import LocalFrame, bearing_deg_to_heading_rad, world_to_ego, wrap_angle_rad
-from ml.gps import Track
+from ml.track import Track
 from ml.poly import fit_poly, local_poly_fit
+from ml.trajectory import TRAJ_STEP_S, TRAJ_STEPS, traj_to_speed_steering
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -34,8 +34,6 @@ IntArray = npt.NDArray[np.int64]
 
 Smoother = Literal["rts", "poly"]
 SMOOTHERS: tuple[Smoother, ...] = ("rts", "poly")
-TRAJ_STEPS = 7  # future points p_1..p_7 (paper: 7 s of future trajectory)
-TRAJ_STEP_S = 1.0
 DROP_REASONS = (
     "invalid",
     "duplicate",
@@ -45,39 +43,6 @@ DROP_REASONS = (
     "accel_jump",
     "short_segment",
 )
-
-
-# --------------------------------------------------------------------------- speed/steering
-
-
-def traj_to_speed_steering(
-    traj_m: npt.ArrayLike, step_s: float = TRAJ_STEP_S
-) -> tuple[FloatArray, FloatArray]:
-    """THE per-step speed and steering of an ego-frame trajectory.
-
-    traj_m (..., K, 2): points p_1..p_K in the ego frame at time t (x forward, y left), one
-    every step_s; p_0 is the origin. speed_k = |p_k - p_(k-1)| / step_s (m/s) and
-    steering_k = atan2 of p_k - p_(k-1) in that same ego frame (rad, left positive).
-    Returns speed_mps (..., K), steering_rad (..., K). A zero step has steering 0.
-    """
-    p = np.asarray(traj_m, dtype=np.float64)
-    if p.ndim < 2 or p.shape[-1] != 2:
-        raise ValueError("traj_m must be (..., K, 2)")
-    prev = np.concatenate((np.zeros_like(p[..., :1, :]), p[..., :-1, :]), axis=-2)
-    step = p - prev
-    speed = np.hypot(step[..., 0], step[..., 1]) / step_s
-    steering = np.arctan2(step[..., 1], step[..., 0])
-    return speed, steering
-
-
-def speed_steering_to_traj(
-    speed_mps: npt.ArrayLike, steering_rad: npt.ArrayLike, step_s: float = TRAJ_STEP_S
-) -> FloatArray:
-    """Exact inverse of :func:`traj_to_speed_steering`: (..., K), (..., K) -> (..., K, 2)."""
-    speed = np.asarray(speed_mps, dtype=np.float64)
-    steering = np.asarray(steering_rad, dtype=np.float64)
-    step = np.stack((np.cos(steering), np.sin(steering)), axis=-1) * (speed * step_s)[..., None]
-    return np.cumsum(step, axis=-2)
 
 
 # --------------------------------------------------------------------------- configs

@@ -1,4 +1,4 @@
-"""ml.annotate: the speed/steering definition, cleaning, smoothing and labels.
+"""ml.annotate: cleaning, smoothing and labels (the speed/steering definition: test_trajectory).
 
 Ground-truth checks use the worlds of bench/annotate_gps.py (a generated drive with
 Gauss-Markov GPS error, and the real comma2k19 drive), so the bench prints what these
@@ -24,7 +24,6 @@ from bench.annotate_gps import (
 from ml.annotate import (
     DROP_REASONS,
     SMOOTHERS,
-    TRAJ_STEPS,
     AnnotateConfig,
     CleanConfig,
     NoiseConfig,
@@ -34,43 +33,13 @@ from ml.annotate import (
     SmoothTrack,
     annotate_track,
     clean_fixes,
-    speed_steering_to_traj,
-    traj_to_speed_steering,
 )
 from ml.geo import LocalFrame, heading_rad_to_bearing_deg
-from ml.gps import Track
+from ml.track import Track
+from ml.trajectory import TRAJ_STEPS, traj_to_speed_steering
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 T0 = 1_750_000_000.0
-
-
-# --------------------------------------------------------------------------- definition
-
-
-def test_speed_steering_of_simple_trajectories() -> None:
-    straight = np.stack((10.0 * np.arange(1, 8), np.zeros(7)), axis=1)
-    speed, steering = traj_to_speed_steering(straight)
-    assert np.allclose(speed, 10.0) and np.allclose(steering, 0.0)
-    # First step 45 degrees to the left, then straight left.
-    traj = np.array([[1.0, 1.0], [1.0, 3.0]])
-    speed, steering = traj_to_speed_steering(traj)
-    assert np.allclose(speed, [math.sqrt(2), 2.0])
-    assert np.allclose(steering, [math.pi / 4, math.pi / 2])
-    speed, _ = traj_to_speed_steering(straight, step_s=0.5)
-    assert np.allclose(speed, 20.0)
-
-
-def test_speed_steering_are_exact_inverses() -> None:
-    rng = np.random.default_rng(0)
-    traj = np.cumsum(rng.normal(0, 5, (50, 4, TRAJ_STEPS, 2)), axis=-2)
-    speed, steering = traj_to_speed_steering(traj)
-    assert speed.shape == (50, 4, TRAJ_STEPS)
-    assert np.allclose(speed_steering_to_traj(speed, steering), traj, atol=1e-9)
-    speed = rng.uniform(0.1, 30, (100, TRAJ_STEPS))
-    steering = rng.uniform(-math.pi, math.pi, (100, TRAJ_STEPS))
-    s2, st2 = traj_to_speed_steering(speed_steering_to_traj(speed, steering))
-    assert np.allclose(s2, speed, atol=1e-9)
-    assert np.allclose(np.angle(np.exp(1j * (st2 - steering))), 0.0, atol=1e-9)
 
 
 # --------------------------------------------------------------------------- configs
