@@ -16,7 +16,8 @@ from app.jobkinds import annotate_drive_spec
 from app.jobs import JobQueue
 from app.models import Blob, Drive, DriveFile, DriveState, FileKind, Upload, UploadState
 from app.storage import Storage, blob_key
-from ml.gps import GpsError, Track, parse_gps, sniff_gps_format, track_from_mp4, write_track_csv
+from ml.gps import GpsError, parse_gps, sniff_gps_format, track_from_mp4
+from ml.track import Track, write_track_csv
 from ml.video import VideoError, VideoLimits, probe_video, sniff_video_container
 
 SNIFF_BYTES = 64 * 1024

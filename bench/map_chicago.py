@@ -39,11 +39,11 @@ from pyproj import Transformer
 
 from ml.annotate import AnnotateConfig, CleanConfig, smooth_track
 from ml.geo import LocalFrame
-from ml.gps import Track
 from ml.roadmap.chicago import CHICAGO_CRS, extract_trips, read_trips, write_truth_csv
 from ml.roadmap.export import centreline_geojson
 from ml.roadmap.graph import Intersection, NodeIndex
 from ml.roadmap.segments import MapBuildConfig, RoadMap, build_map, drop_rare, join_stats
+from ml.track import Track
 
 FloatArray = npt.NDArray[np.float64]
 ROOT = Path(__file__).resolve().parents[1]

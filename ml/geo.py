@@ -25,7 +25,7 @@ import numpy.typing as npt
 from pyproj import Transformer
 
 if TYPE_CHECKING:
-    from ml.gps import Track
+    from ml.track import Track
 
 FloatArray = npt.NDArray[np.float64]
 ArrayLike = npt.ArrayLike

@@ -47,7 +47,7 @@ Accepted formats (``source_format``), recognised from content only, never the fi
     ============  ==================================================================
 
     ISO times without a zone are refused (``no_timezone``): a phone's local time would
-    silently shift the whole drive. The storage format written by :func:`write_track_csv`
+    silently shift the whole drive. The storage format written by ``ml.track.write_track_csv``
     is itself a valid generic CSV.
 ``geojson``
     A FeatureCollection (or a single Feature) of Point features whose properties carry
@@ -103,23 +103,13 @@ import pynmea2
 from pyproj import Transformer
 
 from ml.gpmf import GpmfFixes, GpmfFormatError, read_gpmf_gps
+from ml.track import TRACK_ARRAYS, Track
 
-SOURCE_FORMATS = (
-    "gpx",
-    "nmea",
-    "gpslogger_csv",
-    "csv",
-    "geojson",
-    "gpmf",
-    "mapconstruction_xyt",
-    "exif_jpeg",
-)
 TEXT_FORMATS = ("gpx", "nmea", "gpslogger_csv", "csv", "geojson", "mapconstruction_xyt")
 SNIFF_BYTES = 64 * 1024
 # accuracy ~= HDOP x UERE; 5 m is a typical consumer-receiver user range error.
 HDOP_TO_ACCURACY_M = 5.0
 KNOTS_TO_MPS = 1852.0 / 3600.0
-TRACK_CSV_HEADER = "t_s,lat_deg,lon_deg,alt_m,speed_mps,bearing_deg,accuracy_m"
 
 # Before GPS existed or after 2100 means a unit mix-up (ms vs s) or a broken clock.
 _MIN_T_S = datetime(1980, 1, 1, tzinfo=UTC).timestamp()
@@ -129,41 +119,6 @@ _NAN = float("nan")
 _T = TypeVar("_T")
 
 _FIX_FORMATS = "Upload GPX, NMEA 0183 (RMC/GGA), GPSLogger CSV, CSV with time,lat,lon or GeoJSON."
-
-
-@dataclass(frozen=True, eq=False)
-class Track:
-    """Normalized GPS track; all arrays shape (N,), float64, sorted by t_s strictly increasing."""
-
-    t_s: np.ndarray  # seconds since Unix epoch, UTC
-    lat_deg: np.ndarray  # WGS84
-    lon_deg: np.ndarray
-    alt_m: np.ndarray  # NaN where absent
-    speed_mps: np.ndarray  # NaN where absent
-    bearing_deg: np.ndarray  # clockwise from north, NaN where absent
-    accuracy_m: np.ndarray  # horizontal accuracy/HDOP-derived if given, NaN where absent
-    source_format: str  # one of SOURCE_FORMATS
-
-    def __post_init__(self) -> None:
-        # Frozen means frozen: callers share tracks, so the arrays are made read-only too.
-        n = None
-        for name in _TRACK_ARRAYS:
-            arr = np.array(getattr(self, name), dtype=np.float64)
-            if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
-                raise ValueError(f"Track.{name} must be 1-D with the same length as t_s")
-            n = arr.shape[0]
-            arr.setflags(write=False)
-            object.__setattr__(self, name, arr)
-        if self.source_format not in SOURCE_FORMATS:
-            raise ValueError(f"unknown source_format {self.source_format!r}")
-        if np.any(~(np.diff(self.t_s) > 0)):
-            raise ValueError("Track.t_s must be strictly increasing")
-
-    def __len__(self) -> int:
-        return int(self.t_s.shape[0])
-
-
-_TRACK_ARRAYS = ("t_s", "lat_deg", "lon_deg", "alt_m", "speed_mps", "bearing_deg", "accuracy_m")
 
 
 class GpsError(ValueError):
@@ -188,7 +143,7 @@ class _Rows:
 
     where: list[str] = field(default_factory=list)
     cols: dict[str, list[float]] = field(
-        default_factory=lambda: {name: [] for name in _TRACK_ARRAYS}
+        default_factory=lambda: {name: [] for name in TRACK_ARRAYS}
     )
 
     def add(
@@ -204,7 +159,7 @@ class _Rows:
     ) -> None:
         self.where.append(where)
         values = (t_s, lat_deg, lon_deg, alt_m, speed_mps, bearing_deg, accuracy_m)
-        for name, value in zip(_TRACK_ARRAYS, values, strict=True):
+        for name, value in zip(TRACK_ARRAYS, values, strict=True):
             self.cols[name].append(value)
 
     def __len__(self) -> int:
@@ -1433,70 +1388,3 @@ def _gpmf_rows(fixes: GpmfFixes) -> _Rows:
             accuracy_m=float(fixes.dop[i]) * HDOP_TO_ACCURACY_M,
         )
     return rows
-
-
-# --------------------------------------------------------------------------- storage
-
-
-def write_track_csv(track: Track) -> bytes:
-    """The normalized storage format: TRACK_CSV_HEADER, NaN written empty.
-
-    t_s is written with repr (exact float round trip), lat/lon to 1e-9 deg (~0.1 mm), the
-    other columns to 1e-3 of their unit.
-    """
-    lines = [TRACK_CSV_HEADER]
-    for i in range(len(track)):
-        lines.append(
-            ",".join(
-                (
-                    repr(float(track.t_s[i])),
-                    _fixed(track.lat_deg[i], 9),
-                    _fixed(track.lon_deg[i], 9),
-                    _fixed(track.alt_m[i], 3),
-                    _fixed(track.speed_mps[i], 3),
-                    _fixed(track.bearing_deg[i], 3),
-                    _fixed(track.accuracy_m[i], 3),
-                )
-            )
-        )
-    return ("\n".join(lines) + "\n").encode("ascii")
-
-
-def _fixed(value: float, digits: int) -> str:
-    if math.isnan(value):
-        return ""
-    text = f"{value:.{digits}f}".rstrip("0").rstrip(".")
-    return "0" if text in ("-0", "") else text
-
-
-def read_track_csv(data: bytes, source_format: str = "csv") -> Track:
-    """Inverse of write_track_csv. source_format labels the result (the CSV does not keep it)."""
-    lines = _decode_utf8(data).splitlines()
-    if not lines or lines[0].strip() != TRACK_CSV_HEADER:
-        raise GpsError(
-            "malformed",
-            f"line 1: expected the header {TRACK_CSV_HEADER!r}",
-            "Only files written by write_track_csv can be read back with read_track_csv.",
-        )
-    rows = _Rows()
-    for lineno, line in enumerate(lines[1:], 2):
-        if line.strip():
-            _add_track_csv_line(rows, f"line {lineno}", line)
-    return _finalize(rows, source_format)
-
-
-def _add_track_csv_line(rows: _Rows, where: str, line: str) -> None:
-    cells = line.split(",")
-    if len(cells) != len(_TRACK_ARRAYS):
-        raise GpsError(
-            "malformed",
-            f"{where}: {len(cells)} fields, expected {len(_TRACK_ARRAYS)}",
-            "Do not edit the stored track CSV by hand.",
-        )
-    t_s, lat_deg, lon_deg = (
-        _required_float(c, where, n) for c, n in zip(cells[:3], _TRACK_ARRAYS[:3], strict=True)
-    )
-    alt_m, speed_mps, bearing_deg, accuracy_m = (
-        _csv_float(c, where, n) for c, n in zip(cells[3:], _TRACK_ARRAYS[3:], strict=True)
-    )
-    rows.add(where, t_s, lat_deg, lon_deg, alt_m, speed_mps, bearing_deg, accuracy_m)

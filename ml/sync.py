@@ -41,7 +41,7 @@ from typing import Final, Literal
 import numpy as np
 import numpy.typing as npt
 
-from ml.gps import Track
+from ml.track import Track
 
 FloatArray = npt.NDArray[np.float64]
 U8Array = npt.NDArray[np.uint8]

@@ -17,7 +17,7 @@ from app.models import Area, Blob, Drive, DriveState, FileKind
 from app.tasks.common import materialize
 from ml.drive_annotation import REPORT, DriveAnnotationConfig, annotate_drive
 from ml.frames import FramesError
-from ml.gps import Track, read_track_csv
+from ml.track import Track, read_track_csv
 
 
 @dataclass(frozen=True)

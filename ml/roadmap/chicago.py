@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from ml.gps import MAPCONSTRUCTION_CHICAGO_CRS, Track, parse_gps
+from ml.gps import MAPCONSTRUCTION_CHICAGO_CRS, parse_gps
+from ml.track import Track
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

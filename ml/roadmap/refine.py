@@ -31,7 +31,7 @@ from scipy.ndimage import gaussian_filter1d  # type: ignore[import-untyped]
 
 from ml.annotate import AnnotateConfig, smooth_track
 from ml.geo import LocalFrame
-from ml.gps import Track
+from ml.track import Track
 
 FloatArray = npt.NDArray[np.float64]
 

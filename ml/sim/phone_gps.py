@@ -18,7 +18,7 @@ from datetime import UTC, datetime
 import numpy as np
 import numpy.typing as npt
 
-from ml.gps import Track, write_track_csv
+from ml.track import Track, write_track_csv
 
 FloatArray = npt.NDArray[np.float64]
 GPS_FORMATS = ("gpx", "nmea", "csv", "geojson")

@@ -29,7 +29,7 @@ from app.storage import storage_from_settings
 from ml.annotate import annotate_track
 from ml.drive_annotation import LABELS, REPORT
 from ml.geo import LocalFrame
-from ml.gps import Track, write_track_csv
+from ml.track import Track, write_track_csv
 from tests import tus_helpers as tus
 from tests.conftest import FleetKeys, drive_body
 from tests.jobs_helpers import api_and_worker, wait_for

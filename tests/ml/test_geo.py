@@ -16,7 +16,7 @@ from ml.geo import (
     world_to_ego,
     wrap_angle_rad,
 )
-from ml.gps import Track
+from ml.track import Track
 
 ORIGIN = (44.4268, 26.1025)
 

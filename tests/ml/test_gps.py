@@ -18,14 +18,10 @@ from ml import gpmf
 from ml.gps import (
     HDOP_TO_ACCURACY_M,
     KNOTS_TO_MPS,
-    TRACK_CSV_HEADER,
     GpsError,
-    Track,
     parse_gps,
-    read_track_csv,
     sniff_gps_format,
     track_from_mp4,
-    write_track_csv,
 )
 
 FIXTURES = Path(__file__).resolve().parents[1] / "data" / "gps"
@@ -475,67 +471,6 @@ def test_forced_format_mismatch_is_malformed() -> None:
 def test_unknown_forced_format() -> None:
     assert _error(b"t_s,lat,lon\n", "kml").code == "unknown_format"
     assert _error(b"t_s,lat,lon\n", "gpmf").code == "unknown_format"
-
-
-# --------------------------------------------------------------------------- storage
-
-
-def test_track_csv_round_trip() -> None:
-    track = parse_gps((FIXTURES / "gpslogger.csv").read_bytes())
-    data = write_track_csv(track)
-    assert data.splitlines()[0].decode() == TRACK_CSV_HEADER
-    assert b"nan" not in data.lower()
-    back = read_track_csv(data, source_format="gpslogger_csv")
-    assert back.source_format == "gpslogger_csv"
-    assert len(back) == len(track)
-    np.testing.assert_array_equal(back.t_s, track.t_s)
-    np.testing.assert_allclose(back.lat_deg, track.lat_deg, rtol=0, atol=5e-10)
-    np.testing.assert_allclose(back.lon_deg, track.lon_deg, rtol=0, atol=5e-10)
-    np.testing.assert_array_equal(np.isnan(back.speed_mps), np.isnan(track.speed_mps))
-    assert write_track_csv(back) == data  # exact at the printed precision
-    assert parse_gps(data).source_format == "csv"  # storage CSV is a valid generic CSV
-
-
-def test_track_csv_keeps_sub_microsecond_time() -> None:
-    t_s = np.array([1557166507.395, 1557166507.4576875, 1700000000.123456789])
-    track = Track(
-        t_s=t_s,
-        lat_deg=np.array([33.1268403, -0.0000000001, -89.999999999]),
-        lon_deg=np.array([-117.3274043, 179.999999999, 0.0]),
-        alt_m=np.full(3, np.nan),
-        speed_mps=np.full(3, np.nan),
-        bearing_deg=np.full(3, np.nan),
-        accuracy_m=np.full(3, np.nan),
-        source_format="gpmf",
-    )
-    back = read_track_csv(write_track_csv(track))
-    np.testing.assert_array_equal(back.t_s, t_s)
-    assert back.lat_deg[1] == 0.0
-    assert back.lon_deg[1] == pytest.approx(179.999999999, abs=1e-12)
-    assert np.all(np.isnan(back.alt_m))
-
-
-def test_read_track_csv_rejects_other_headers() -> None:
-    with pytest.raises(GpsError) as info:
-        read_track_csv(b"t_s,lat,lon\n1,2,3\n")
-    assert info.value.code == "malformed"
-
-
-def test_track_is_immutable_and_validated() -> None:
-    track = parse_gps((FIXTURES / "generic.csv").read_bytes())
-    with pytest.raises(ValueError, match="read-only"):
-        track.lat_deg[0] = 0.0
-    with pytest.raises(ValueError, match="strictly increasing"):
-        Track(
-            t_s=np.array([2.0, 1.0]),
-            lat_deg=np.zeros(2),
-            lon_deg=np.zeros(2),
-            alt_m=np.zeros(2),
-            speed_mps=np.zeros(2),
-            bearing_deg=np.zeros(2),
-            accuracy_m=np.zeros(2),
-            source_format="csv",
-        )
 
 
 # --------------------------------------------------------------------------- sniffing

@@ -5,7 +5,6 @@ import pytest
 
 from ml.annotate import AnnotateConfig, annotate_track
 from ml.geo import LocalFrame
-from ml.gps import Track
 from ml.roadmap.refine import (
     MAX_EXTRAPOLATION_S,
     DriveCorrection,
@@ -15,6 +14,7 @@ from ml.roadmap.refine import (
     load_corrections,
     refine_labels,
 )
+from ml.track import Track
 
 AREA = LocalFrame(60.17, 24.94)
 
