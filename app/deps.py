@@ -31,15 +31,8 @@ def get_sessionmaker(request: Request) -> sessionmaker[Session]:
 
 def get_session(request: Request) -> Iterator[Session]:
     """One transaction per request: commit on success, roll back on error (DESIGN.md #5)."""
-    session = get_sessionmaker(request)()
-    try:
+    with session_scope(get_sessionmaker(request)) as session:
         yield session
-        session.commit()
-    except BaseException:
-        session.rollback()
-        raise
-    finally:
-        session.close()
 
 
 # scope="function": the commit runs before the response is sent, so a client that got its 201

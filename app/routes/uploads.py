@@ -3,11 +3,12 @@
 import errno
 import hashlib
 import logging
+from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Header, Request, Response
+from fastapi import APIRouter, Depends, Header, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
@@ -45,6 +46,28 @@ router = APIRouter(prefix="/v1/uploads", tags=["uploads"])
 
 TusHeader = Annotated[str | None, Header(alias="Tus-Resumable")]
 
+
+@dataclass
+class TusWrite:
+    """What the two routes that take bytes (creation-with-upload and PATCH) both read: the
+    caller, where the bytes go, and the tus headers they share."""
+
+    request: Request
+    principal: DeviceAuth
+    factory: SessionFactoryDep
+    settings: SettingsDep
+    storage: StorageDep
+    tus_resumable: TusHeader = None
+    upload_checksum: Annotated[str | None, Header(alias="Upload-Checksum")] = None
+    content_type: Annotated[str | None, Header(alias="Content-Type")] = None
+
+    @property
+    def is_offset_stream(self) -> bool:
+        """The body is upload bytes (tus' application/offset+octet-stream)."""
+        return (self.content_type or "").split(";")[0].strip().lower() == OFFSET_CONTENT_TYPE
+
+
+TusWriteDep = Annotated[TusWrite, Depends()]
 
 GONE_STATES = {UploadState.terminated.value, UploadState.expired.value, UploadState.rejected.value}
 
@@ -157,19 +180,12 @@ def _create_row(
 
 @router.post("", status_code=201, summary="Create an upload (tus creation, creation-with-upload)")
 async def create_upload(
-    request: Request,
-    principal: DeviceAuth,
-    factory: SessionFactoryDep,
-    settings: SettingsDep,
-    storage: StorageDep,
-    tus_resumable: TusHeader = None,
+    write: TusWriteDep,
     upload_length: Annotated[str | None, Header(alias="Upload-Length")] = None,
     upload_defer_length: Annotated[str | None, Header(alias="Upload-Defer-Length")] = None,
     upload_metadata: Annotated[str | None, Header(alias="Upload-Metadata")] = None,
-    upload_checksum: Annotated[str | None, Header(alias="Upload-Checksum")] = None,
-    content_type: Annotated[str | None, Header(alias="Content-Type")] = None,
 ) -> Response:
-    check_tus_resumable(tus_resumable)
+    check_tus_resumable(write.tus_resumable)
     if upload_defer_length is not None:
         raise Problem(
             400,
@@ -180,23 +196,19 @@ async def create_upload(
         )
     length = parse_int_header(upload_length, "Upload-Length")
     meta = parse_metadata(upload_metadata)
-    fields = _validate_creation(settings, length, meta)
-    checksum = parse_checksum(upload_checksum)
+    fields = _validate_creation(write.settings, length, meta)
+    checksum = parse_checksum(write.upload_checksum)
     upload = await run_in_threadpool(
-        _create_row, factory, settings, principal.fleet_id, fields, length, meta
+        _create_row, write.factory, write.settings, write.principal.fleet_id, fields, length, meta
     )
     headers = {
         "Location": f"/v1/uploads/{upload.id}",
         "Upload-Expires": http_date(upload.expires_at),
     }
-    if _is_offset_stream(content_type):
-        offset = await _receive(request, factory, settings, storage, upload.id, 0, checksum)
+    if write.is_offset_stream:
+        offset = await _receive(write, upload.id, 0, checksum)
         headers["Upload-Offset"] = str(offset)
     return Response(status_code=201, headers=headers)
-
-
-def _is_offset_stream(content_type: str | None) -> bool:
-    return (content_type or "").split(";")[0].strip().lower() == OFFSET_CONTENT_TYPE
 
 
 def _load(session: Session, fleet_id: str, upload_id: str) -> Upload:
@@ -272,35 +284,28 @@ def get_upload(upload_id: str, principal: DeviceAuth, session: SessionDep) -> Up
 @router.patch("/{upload_id}", status_code=204, summary="Append bytes at Upload-Offset (tus core)")
 async def patch_upload(
     upload_id: str,
-    request: Request,
-    principal: DeviceAuth,
-    factory: SessionFactoryDep,
-    settings: SettingsDep,
-    storage: StorageDep,
-    tus_resumable: TusHeader = None,
+    write: TusWriteDep,
     upload_offset: Annotated[str | None, Header(alias="Upload-Offset")] = None,
-    upload_checksum: Annotated[str | None, Header(alias="Upload-Checksum")] = None,
-    content_type: Annotated[str | None, Header(alias="Content-Type")] = None,
 ) -> Response:
-    check_tus_resumable(tus_resumable)
-    if not _is_offset_stream(content_type):
+    check_tus_resumable(write.tus_resumable)
+    if not write.is_offset_stream:
         # tus 1.0.0 says SHOULD 415; tusd, the reference server, answers 400
         # (ERR_INVALID_CONTENT_TYPE), and tus clients treat the two alike.
         raise Problem(
             400,
             "wrong_content_type",
-            f"PATCH needs Content-Type {OFFSET_CONTENT_TYPE}, not {content_type!r}.",
+            f"PATCH needs Content-Type {OFFSET_CONTENT_TYPE}, not {write.content_type!r}.",
             fix=f"Send the raw bytes with Content-Type: {OFFSET_CONTENT_TYPE} (no multipart).",
             field="Content-Type",
         )
     offset = parse_int_header(upload_offset, "Upload-Offset")
-    checksum = parse_checksum(upload_checksum)
+    checksum = parse_checksum(write.upload_checksum)
 
-    upload = await run_in_threadpool(_live_detached, factory, upload_id, principal.fleet_id)
-    new_offset = await _receive(
-        request, factory, settings, storage, upload_id, offset, checksum, upload
+    upload = await run_in_threadpool(
+        _live_detached, write.factory, upload_id, write.principal.fleet_id
     )
-    expires = utcnow() + timedelta(seconds=settings.upload_expiry_s)
+    new_offset = await _receive(write, upload_id, offset, checksum, upload)
+    expires = utcnow() + timedelta(seconds=write.settings.upload_expiry_s)
     return Response(
         status_code=204,
         headers={"Upload-Offset": str(new_offset), "Upload-Expires": http_date(expires)},
@@ -308,10 +313,7 @@ async def patch_upload(
 
 
 async def _receive(
-    request: Request,
-    factory: sessionmaker[Session],
-    settings: Settings,
-    storage: Storage,
+    write: TusWrite,
     upload_id: str,
     offset: int,
     checksum: Checksum | None,
@@ -321,6 +323,12 @@ async def _receive(
 
     `upload`: the row as the caller just read it, if it did (one database round trip fewer).
     """
+    request, factory, settings, storage = (
+        write.request,
+        write.factory,
+        write.settings,
+        write.storage,
+    )
     root = settings.resolved_upload_dir
     data_path = partial_paths(root, upload_id)[0]
     # Checked before the lock too, so requests to finished uploads never recreate lock files.
