@@ -16,6 +16,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from app.config import Settings
+from app.db import migrate
 from app.models import Role
 
 app = typer.Typer(help="navloc: learn to localize and guide a car from a phone camera.")
@@ -29,26 +30,6 @@ app.add_typer(uploads_app, name="uploads")
 app.add_typer(jobs_app, name="jobs")
 # Wide enough for the demo's tables when output goes to a file or CI log.
 console = Console(width=None if sys.stdout.isatty() else 150)
-
-
-def _alembic_ini() -> Path:
-    """The source tree's alembic.ini, or the working directory's (an installed image)."""
-    for candidate in (Path(__file__).resolve().parent.parent, Path.cwd()):
-        if (candidate / "alembic.ini").is_file():
-            return candidate / "alembic.ini"
-    raise typer.BadParameter("alembic.ini not found; run from the navloc checkout")
-
-
-def migrate(settings: Settings, revision: str = "head") -> None:
-    """Bring the schema to `revision` (Alembic)."""
-    from alembic import command
-    from alembic.config import Config
-
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
-    cfg = Config(str(_alembic_ini()))
-    cfg.set_main_option("sqlalchemy.url", settings.resolved_database_url)
-    cfg.attributes["configure_logger"] = False
-    command.upgrade(cfg, revision)
 
 
 @db_app.command("upgrade")

@@ -1,13 +1,16 @@
-"""Engine, declarative Base and the request-scoped session (commit on success)."""
+"""Engine, declarative Base, the unit-of-work session (commit on success) and migrations."""
 
 import logging
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import MetaData, create_engine, event
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+
+from app.config import Settings
 
 # Stable constraint names, so Alembic can alter them in SQLite batch mode and on Postgres.
 NAMING_CONVENTION = {
@@ -82,3 +85,24 @@ def _run_after_commit(session: Session) -> None:
 @event.listens_for(Session, "after_rollback")
 def _drop_after_commit(session: Session) -> None:
     session.info.pop("after_commit", None)
+
+
+def _alembic_ini() -> Path:
+    """The source tree's alembic.ini, or the working directory's (an installed image)."""
+    for candidate in (Path(__file__).resolve().parent.parent, Path.cwd()):
+        if (candidate / "alembic.ini").is_file():
+            return candidate / "alembic.ini"
+    raise FileNotFoundError("alembic.ini not found; run from the navloc checkout")
+
+
+def migrate(settings: Settings, revision: str = "head") -> None:
+    """Bring the schema to `revision` (Alembic)."""
+    # Imported here: Alembic is needed only by the processes that migrate.
+    from alembic import command
+    from alembic.config import Config
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    cfg = Config(str(_alembic_ini()))
+    cfg.set_main_option("sqlalchemy.url", settings.resolved_database_url)
+    cfg.attributes["configure_logger"] = False
+    command.upgrade(cfg, revision)

@@ -31,7 +31,7 @@ from rich.table import Table
 from app.auth import create_key, get_or_create_fleet
 from app.client import api, create_drive, get_drive, upload_file
 from app.config import Settings
-from app.db import make_engine, make_sessionmaker, session_scope
+from app.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.main import create_app
 from app.models import Role
 from app.server import serve_in_thread
@@ -92,8 +92,6 @@ def _bootstrap_keys(settings: Settings) -> dict[Role, str]:
 
 
 def run_demo(data_dir: Path, console: Console) -> None:
-    from app.cli import migrate
-
     shutil.rmtree(data_dir, ignore_errors=True)
     work = data_dir / "phone"
     work.mkdir(parents=True)
@@ -142,7 +140,7 @@ def run_demo(data_dir: Path, console: Console) -> None:
         mapping = progress.add_task("building the map (map.build jobs)", total=None)
         version = _wait_map(base_url, keys[Role.admin], area["id"])
         progress.update(mapping, total=1, completed=1)
-        _print_annotations(console, results, data_dir)
+        _print_annotations(console, base_url, keys[Role.device], results, data_dir)
         _print_map(console, base_url, keys, area["id"], version, data_dir)
 
 
@@ -183,8 +181,23 @@ def _wait_annotated(
         time.sleep(1.0)
 
 
+def _download(base_url: str, key: str, path: str, dest: Path) -> Path | None:
+    """GET one file from the API into `dest`, as a user would (the blobs may be on S3);
+    None when the API has no such file."""
+    resp = httpx.get(f"{base_url}{path}", headers={"Authorization": f"Bearer {key}"}, timeout=60)
+    if resp.status_code == 404:
+        return None
+    resp.raise_for_status()
+    dest.write_bytes(resp.content)
+    return dest
+
+
 def _print_annotations(
-    console: Console, results: list[tuple[DemoDrive, dict[str, Any]]], data_dir: Path
+    console: Console,
+    base_url: str,
+    key: str,
+    results: list[tuple[DemoDrive, dict[str, Any]]],
+    data_dir: Path,
 ) -> None:
     table = Table(title="automatic annotation (annotate.drive jobs)")
     columns = ("drive", "state", "frames", "labelled / 7 s future", "clock offset", "true", "plot")
@@ -196,11 +209,9 @@ def _print_annotations(
         ann = read.get("annotation") or {}
         plot = ""
         if "job_id" in ann and "error" not in ann:
-            src = data_dir / "blobs" / "jobs" / ann["job_id"] / "annotation.png"
-            if src.is_file():
-                dest = plots / f"{read['id']}.png"
-                shutil.copyfile(src, dest)
-                plot = str(dest)
+            path = f"/v1/drives/{read['id']}/annotation/annotation.png"
+            dest = _download(base_url, key, path, plots / f"{read['id']}.png")
+            plot = str(dest) if dest is not None else ""
         offset = (
             f"{ann['clock_offset_s']:+.2f} s "
             + (
@@ -303,13 +314,8 @@ def _print_map(
     data_dir: Path,
 ) -> None:
     stats = version["stats"]
-    png = httpx.get(
-        f"{base_url}/v1/areas/{area_id}/maps/{version['version']}/map.png",
-        headers={"Authorization": f"Bearer {keys[Role.driver]}"},
-        timeout=60,
-    )
-    plot = data_dir / "plots" / "map.png"
-    plot.write_bytes(png.content)
+    path = f"/v1/areas/{area_id}/maps/{version['version']}/map.png"
+    plot = _download(base_url, keys[Role.driver], path, data_dir / "plots" / "map.png")
     console.print(
         f"[bold]map version {version['version']}[/] ({version['node_source']} nodes): "
         f"{stats['nodes']} nodes, {stats['roads']} roads, {stats['turns']} turns, "

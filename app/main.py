@@ -1,4 +1,5 @@
-"""create_app(): lifespan (engine, storage, sweeper), routers and problem+json errors."""
+"""create_app(): lifespan (engine, storage, sweeper), routers and problem+json errors; `app`,
+the instance `uvicorn app.main:app` serves."""
 
 import asyncio
 import contextlib
@@ -131,3 +132,10 @@ def iter_api_routes(routes: Sequence[BaseRoute]) -> Iterator[APIRoute]:
         nested = getattr(route, "original_router", None)
         if nested is not None:
             yield from iter_api_routes(nested.routes)
+
+
+# `uvicorn app.main:app`, FastAPI's conventional entry point: settings from the environment,
+# like `navloc serve`. Building it is cheap and touches no database or disk (the lifespan
+# does, when a server starts it). No `import app.<module>` may follow this line: it would
+# rebind `app` to the package, and every request would answer 500.
+app = create_app()

@@ -35,8 +35,7 @@ sys.path.insert(0, str(REPO_ROOT))
 
 
 from app.auth import get_or_create_fleet  # noqa: E402
-from app.cli import migrate  # noqa: E402
-from app.db import session_scope  # noqa: E402
+from app.db import migrate, session_scope  # noqa: E402
 from app.jobs import JobSpec  # noqa: E402
 from tests.jobs_helpers import (  # noqa: E402
     HEARTBEAT_S,

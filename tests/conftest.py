@@ -13,9 +13,8 @@ import pytest
 from sqlalchemy.orm import Session
 
 from app.auth import create_key, get_or_create_fleet
-from app.cli import migrate
 from app.config import Settings
-from app.db import make_engine, make_sessionmaker, session_scope
+from app.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.main import create_app
 from app.models import Role
 from app.server import serve_in_thread

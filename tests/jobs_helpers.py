@@ -22,9 +22,8 @@ import httpx
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.cli import migrate
 from app.config import Settings
-from app.db import make_engine, make_sessionmaker, session_scope
+from app.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.jobs import JobQueue, JobSpec, make_celery
 from app.main import create_app
 from app.models import FINISHED_JOB_STATES, Job, JobArtifact

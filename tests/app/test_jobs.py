@@ -19,9 +19,8 @@ import httpx
 import pytest
 from sqlalchemy import select
 
-from app.cli import migrate
 from app.config import Settings
-from app.db import session_scope
+from app.db import migrate, session_scope
 from app.jobs import JobQueue, JobSpec, make_celery
 from app.models import Job
 from tests.conftest import FleetKeys, make_settings, new_fleet

@@ -17,9 +17,8 @@ from pathlib import Path
 import pytest
 from sqlalchemy import create_engine, text
 
-from app.cli import migrate
 from app.config import Settings
-from app.db import session_scope
+from app.db import migrate, session_scope
 from app.jobs import JobQueue, JobSpec, make_celery
 from app.models import Job
 from tests.conftest import FleetKeys, new_fleet

@@ -17,8 +17,8 @@ import httpx
 import pytest
 from moto.server import ThreadedMotoServer
 
-from app.cli import migrate
 from app.config import Settings
+from app.db import migrate
 from app.main import create_app
 from app.server import free_port, serve_in_thread
 from app.storage import LocalStorage, Storage, blob_key
