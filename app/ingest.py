@@ -28,7 +28,6 @@ GPS_MEDIA_TYPES = {
     "gpslogger_csv": "text/csv",
     "csv": "text/csv",
     "geojson": "application/geo+json",
-    "mapconstruction_xyt": "text/plain",
     "exif_jpeg": "image/jpeg",
 }
 TRACK_MEDIA_TYPE = "text/csv; navloc=track"

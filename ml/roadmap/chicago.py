@@ -9,12 +9,15 @@ are read as shipped, without unpacking:
 - ``maps_chicago.zip``: ``chicago_vertices_osm.txt`` (``id,x,y``) and
   ``chicago_edges_osm.txt`` (``id,from,to,flag``), the OSM graph of the traced area, same CRS.
 
-Trips become :class:`ml.gps.Track` through ``ml.gps.parse_gps`` itself (format
-``mapconstruction_xyt``), so the benchmark exercises the upload parser.
+Trips become :class:`ml.track.Track` through :func:`read_xyt` (``source_format``
+``mapconstruction_xyt``), with the same validation as an upload (``ml.gps.base.finalize``).
+They are benchmark input, not a phone upload format: ``ml.gps.parse_gps`` refuses them (issue
+14), as a file with no CRS cannot be placed without knowing which benchmark it came from.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 import zipfile
 from dataclasses import dataclass
@@ -22,14 +25,17 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from pyproj import Transformer
 
-from ml.gps import MAPCONSTRUCTION_CHICAGO_CRS, parse_gps
+from ml.gps.base import GpsError, Rows, decode_utf8, finalize
 from ml.track import Track
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
-CHICAGO_CRS = MAPCONSTRUCTION_CHICAGO_CRS
+# The trip files carry no CRS; mapconstruction.org's Chicago is UTM 16N (first fix -> 41.874 N,
+# -87.652 E, checked in shared/data/mapconstruction/README.md).
+CHICAGO_CRS = "EPSG:32616"
 TRIP_NAME_RE = re.compile(r"^chicago/trips/trip_(\d+)\.txt$")  # not __MACOSX/ forks
 VERTICES_NAME = "chicago_vertices_osm.txt"
 EDGES_NAME = "chicago_edges_osm.txt"
@@ -49,12 +55,53 @@ def _trip_number(name: str) -> int:
 
 
 def read_trips(tracks_zip: Path) -> list[tuple[str, Track]]:
-    """(member name, Track) of every trip, parsed by content sniffing like an upload."""
+    """(member name, Track) of every trip, in trip-number order."""
     out = []
     with zipfile.ZipFile(tracks_zip) as zf:
         for name in trip_names(tracks_zip):
-            out.append((name, parse_gps(zf.read(name))))
+            out.append((name, read_xyt(zf.read(name))))
     return out
+
+
+# --------------------------------------------------------------------------- x y t trips
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_XYT_LINE_RE = re.compile(rf"^\s*({_NUMBER})\s+({_NUMBER})\s+({_NUMBER})\s*$")
+_XYT_FIX = "Write one fix per line as 'x y t' (UTM metres, Unix seconds) separated by blanks."
+
+
+def read_xyt(data: bytes, crs: str = CHICAGO_CRS) -> Track:
+    """A mapconstruction.org trip file ('x y t' lines, x/y metres in crs, t Unix s) as a Track.
+
+    The file does not name its zone, so the caller does: Chicago's is the default, another
+    city's trips (Berlin: EPSG:32633) pass theirs. Raises GpsError naming the bad line, with
+    the same checks as an upload (time order, repeats, coordinate and time range).
+    """
+    where: list[str] = []
+    xyt: list[list[float]] = []
+    for lineno, line in enumerate(decode_utf8(data).splitlines(), 1):
+        if not line.strip():
+            continue
+        match = _XYT_LINE_RE.match(line)
+        if match is None:
+            raise GpsError(
+                "malformed", f"line {lineno}: {line[:60]!r} is not three numbers 'x y t'", _XYT_FIX
+            )
+        where.append(f"line {lineno}")
+        xyt.append([float(v) for v in match.groups()])
+    rows = Rows()
+    if xyt:
+        arr = np.asarray(xyt, dtype=np.float64)
+        lon_deg, lat_deg = _projected_to_wgs84(crs).transform(arr[:, 0], arr[:, 1])
+        for w, t_s, lat, lon in zip(where, arr[:, 2], lat_deg, lon_deg, strict=True):
+            rows.add(w, float(t_s), float(lat), float(lon))
+    return finalize(rows, "mapconstruction_xyt")
+
+
+@functools.lru_cache(maxsize=8)
+def _projected_to_wgs84(crs: str) -> Transformer:
+    # always_xy: (easting, northing) -> (lon, lat) whatever axis order the CRS declares.
+    return Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
 
 
 def extract_trips(tracks_zip: Path, out_dir: Path) -> Path:

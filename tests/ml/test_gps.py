@@ -14,11 +14,11 @@ import av
 import numpy as np
 import pytest
 
-from ml import gpmf
 from ml.gps import (
     HDOP_TO_ACCURACY_M,
     KNOTS_TO_MPS,
     GpsError,
+    gpmf,
     parse_gps,
     sniff_gps_format,
     track_from_mp4,

@@ -1,4 +1,4 @@
-"""ml.gps on two more real formats: mapconstruction.org Chicago trips and EXIF-geotagged photos.
+"""Two more real formats: mapconstruction.org Chicago trips (benchmark input) and EXIF photos.
 
 The real files come from ../shared/data (mapconstruction/, gps_traces_misc/); they are read
 where they lie, without a skip: these tests are about those very files.
@@ -16,14 +16,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from ml.gps import (
-    GpsError,
-    parse_gps,
-    parse_mapconstruction_trip,
-    sniff_gps_format,
-    track_from_photos,
-)
-from ml.roadmap.chicago import read_trips, read_truth_graph, trip_names
+from ml.gps import GpsError, parse_gps, sniff_gps_format, track_from_photos
+from ml.roadmap.chicago import read_trips, read_truth_graph, read_xyt, trip_names
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 TRACKS_ZIP = SHARED / "mapconstruction" / "tracks_chicago.zip"
@@ -49,7 +43,7 @@ def _error(data: bytes, fmt: str | None = None) -> GpsError:
 # --------------------------------------------------------------------------- Chicago trips
 
 
-def test_all_chicago_trips_parse_by_sniffing() -> None:
+def test_all_chicago_trips_read() -> None:
     trips = read_trips(TRACKS_ZIP)
     # README of shared/data/mapconstruction: 889 trips, 118,360 points.
     assert len(trips) == 889
@@ -69,16 +63,29 @@ def test_all_chicago_trips_parse_by_sniffing() -> None:
 def test_chicago_trip_1_values() -> None:
     with zipfile.ZipFile(TRACKS_ZIP) as zf:
         data = zf.read("chicago/trips/trip_1.txt")
-    assert sniff_gps_format(data) == "mapconstruction_xyt"
-    track = parse_gps(data)
+    track = read_xyt(data)
     assert len(track) == 102
     # first line: 446318.628166 4636025.896151 1301919053.0 (Unix seconds, 2011-04-04 UTC)
     assert track.t_s[0] == _utc_s("2011-04-04T12:10:53Z")
     assert track.lat_deg[0] == pytest.approx(41.874332, abs=1e-6)
     assert track.lon_deg[0] == pytest.approx(-87.646915, abs=1e-6)
     assert np.all(np.isnan(track.speed_mps)) and np.all(np.isnan(track.alt_m))
-    same = parse_mapconstruction_trip(data, "EPSG:32616")
+    same = read_xyt(data, "EPSG:32616")
     np.testing.assert_array_equal(same.lat_deg, track.lat_deg)
+    # The file names no zone: read in UTM 33N (Berlin) the same numbers land 54 km west of 15 E.
+    berlin = read_xyt(data, "EPSG:32633")
+    assert berlin.lon_deg[0] == pytest.approx(15.0 - 0.65, abs=0.1)
+
+
+def test_chicago_trip_is_not_an_upload_format() -> None:
+    """x y t files are benchmark input (issue 14): the upload parser refuses them."""
+    with zipfile.ZipFile(TRACKS_ZIP) as zf:
+        data = zf.read("chicago/trips/trip_1.txt")
+    assert sniff_gps_format(data) is None
+    assert _error(data).code == "unknown_format"
+    forced = _error(data, "mapconstruction_xyt")
+    assert forced.code == "unknown_format"
+    assert "'mapconstruction_xyt' cannot be parsed" in forced.detail
 
 
 def test_chicago_trips_lie_on_the_truth_map() -> None:
@@ -101,24 +108,29 @@ def _xyt_lines(n: int, t0_s: float = 1301919053.0) -> bytes:
     )
 
 
-def test_xyt_sniffing_is_strict() -> None:
-    assert sniff_gps_format(_xyt_lines(2)) == "mapconstruction_xyt"
-    assert sniff_gps_format(b"1 2 3\n4 5 6\n") is None  # not UTM metres
-    assert sniff_gps_format(b"446318.6 4636025.8 13.0\n") is None  # relative time
-    assert sniff_gps_format(b"446318.6,4636025.8,1301919053\n") is None  # commas: not this
-    assert sniff_gps_format(_xyt_lines(1) + b"x y t\n") is None  # the first 5 lines decide
-    assert sniff_gps_format(_xyt_lines(5) + b"x y t\n") == "mapconstruction_xyt"
+def test_xyt_is_never_sniffed() -> None:
+    for data in (_xyt_lines(2), _xyt_lines(5) + b"x y t\n", b"446318.6 4636025.8 13.0\n"):
+        assert sniff_gps_format(data) is None
+    assert len(read_xyt(_xyt_lines(2))) == 2
 
 
 def test_xyt_bad_line_is_malformed_with_its_number() -> None:
-    err = _error(_xyt_lines(5) + b"\n446297.1 4636013.0\n")
-    assert err.code == "malformed"
-    assert err.detail.startswith("line 7:")
+    with pytest.raises(GpsError) as info:
+        read_xyt(_xyt_lines(5) + b"\n446297.1 4636013.0\n")
+    assert info.value.code == "malformed"
+    assert info.value.detail.startswith("line 7:")
 
 
 def test_xyt_time_backwards_is_refused() -> None:
-    data = _xyt_lines(5) + _xyt_lines(1, t0_s=1301919000.0)
-    assert _error(data).code == "time_backwards"
+    with pytest.raises(GpsError) as info:
+        read_xyt(_xyt_lines(5) + _xyt_lines(1, t0_s=1301919000.0))
+    assert info.value.code == "time_backwards"
+
+
+def test_xyt_empty_file_has_too_few_points() -> None:
+    with pytest.raises(GpsError) as info:
+        read_xyt(b"\n\n")
+    assert info.value.code == "too_few_points"
 
 
 # --------------------------------------------------------------------------- EXIF photos

@@ -1,5 +1,7 @@
 """GoPro GPMF telemetry: the GPS fixes embedded in a GoPro MP4's 'gpmd' data track.
 
+:func:`track_from_mp4` is the entry point: a video's GPS as a ``gpmf`` Track, or None.
+
 Why PyAV + our own KLV decoder rather than the telemetry-parser package:
 - PyAV demuxes only the packets of the data tracks, one at a time, so a multi-GB video is
   never read into memory; the GPS part of a packet is a few hundred bytes.
@@ -24,6 +26,9 @@ from datetime import UTC, datetime
 
 import av
 import numpy as np
+
+from ml.gps.base import HDOP_TO_ACCURACY_M, GpsError, Rows, finalize
+from ml.track import Track
 
 # GPS9's day count starts here (GoPro docs: "days since 2000").
 _GPS9_EPOCH_S = datetime(2000, 1, 1, tzinfo=UTC).timestamp()
@@ -315,3 +320,44 @@ def read_gpmf_gps(path: str | os.PathLike[str]) -> GpmfFixes | None:
     GpmfFormatError when telemetry packets are corrupt and none yields GPS.
     """
     return fixes_from_packets(iter_gpmd_packets(path))
+
+
+# --------------------------------------------------------------------------- Track
+
+
+def track_from_mp4(path: str | os.PathLike[str]) -> Track | None:
+    """GPS of a GoPro MP4 (GPMF GPS5/GPS9) as a 'gpmf' Track; None when it carries no GPS."""
+    try:
+        fixes = read_gpmf_gps(path)
+    except av.error.FFmpegError as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise  # our caller passed a wrong path; not the user's fault
+        raise GpsError(
+            "malformed",
+            f"the video cannot be read as MP4/MOV: {exc}",
+            "Upload the original file from the camera.",
+        ) from exc
+    except GpmfFormatError as exc:
+        raise GpsError(
+            "malformed",
+            f"the GoPro telemetry track is corrupt: {exc}",
+            "Upload the original file from the camera (not a re-encoded copy).",
+        ) from exc
+    if fixes is None:
+        return None
+    return finalize(_gpmf_rows(fixes), "gpmf")
+
+
+def _gpmf_rows(fixes: GpmfFixes) -> Rows:
+    rows = Rows()
+    for i in range(fixes.t_s.shape[0]):
+        rows.add(
+            f"GPS sample {i}",
+            float(fixes.t_s[i]),
+            float(fixes.lat_deg[i]),
+            float(fixes.lon_deg[i]),
+            alt_m=float(fixes.alt_m[i]),
+            speed_mps=float(fixes.speed_mps[i]),
+            accuracy_m=float(fixes.dop[i]) * HDOP_TO_ACCURACY_M,
+        )
+    return rows
