@@ -15,11 +15,11 @@ import networkx as nx  # type: ignore[import-untyped]
 from app.storage import Storage
 from ml.geo import LocalFrame, bearing_deg_to_heading_rad
 from ml.roadmap.graph import RoadId
+from ml.roadmap.map import RoadMap
 from ml.roadmap.mapjson import road_map_from_json
 from ml.roadmap.planning import PlanConfig, RoadGraph, plan_routes, split_plan
 from ml.roadmap.project import MapProjector
 from ml.roadmap.routing import Route, plan_route, routing_graph
-from ml.roadmap.segments import RoadMap
 
 MAP_DOCUMENT = "map.json"
 MAP_GEOJSON = "map.geojson"

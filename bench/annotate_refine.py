@@ -32,6 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.map_world import SAMPLE_DT_S, SimDrive, simulate_gps_drives
 from ml.annotate import AnnotateConfig, annotate_track
 from ml.geo import LocalFrame, angle_diff_rad, world_to_ego
+from ml.roadmap.align import build_map_aligned
+from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import NodeIndex
 from ml.roadmap.proposals import ProposalConfig, propose_nodes
 from ml.roadmap.refine import (
@@ -40,7 +42,6 @@ from ml.roadmap.refine import (
     refine_labels,
     sampled_passes,
 )
-from ml.roadmap.segments import MapBuildConfig, build_map_aligned
 from ml.trajectory import TRAJ_STEPS, traj_to_speed_steering
 
 LABEL_HZ = 10.0

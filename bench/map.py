@@ -39,7 +39,10 @@ sys.path.insert(0, str(REPO_ROOT))
 sys.path.insert(0, str(REPO_ROOT / "bench"))
 
 from ml.geo import LocalFrame  # noqa: E402
+from ml.roadmap.align import build_map  # noqa: E402
+from ml.roadmap.fit import MapBuildConfig  # noqa: E402
 from ml.roadmap.graph import Intersection, NodeIndex  # noqa: E402
+from ml.roadmap.map import RoadMap  # noqa: E402
 from ml.roadmap.mapjson import map_json_bytes, road_map_to_json  # noqa: E402
 from ml.roadmap.plots import (  # noqa: E402
     busiest_node,
@@ -50,7 +53,6 @@ from ml.roadmap.plots import (  # noqa: E402
 from ml.roadmap.project import MapProjector  # noqa: E402
 from ml.roadmap.raster import area_raster, ego_crop, ego_crops, route_layer  # noqa: E402
 from ml.roadmap.routing import NoRouteError, Route, plan_route  # noqa: E402
-from ml.roadmap.segments import MapBuildConfig, RoadMap, build_map  # noqa: E402
 
 FloatArray = npt.NDArray[np.float64]
 KM_PER_DRIVE = 4.2  # a 10 min drive of the drive world covers ~4.2 km (measured)

@@ -59,10 +59,11 @@ from scipy.spatial import cKDTree  # type: ignore[import-untyped]
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.map_world import MIN_TRAVERSALS, World, cached_gps_world, connected_truth, score
+from ml.roadmap.align import build_map, join_stats
 from ml.roadmap.export import centreline_geojson
+from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
 from ml.roadmap.proposals import ProposalConfig, propose_nodes
-from ml.roadmap.segments import MapBuildConfig, build_map, join_stats
 
 FloatArray = npt.NDArray[np.float64]
 RECALL_M = 10.0  # issue 6: a proposal within 10 m of a true intersection

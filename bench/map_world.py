@@ -39,19 +39,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ml.annotate import AnnotateConfig, smooth_track
 from ml.geo import LocalFrame
 from ml.gps import parse_gps
+from ml.roadmap.align import build_map, join_stats, pin_joins
 from ml.roadmap.export import centreline_geojson
+from ml.roadmap.fit import MapBuildConfig, bucket_tracks, fit_initial, refit_with_neighbours
 from ml.roadmap.graph import Intersection, NodeIndex, RoadId
+from ml.roadmap.map import RoadMap
 from ml.roadmap.project import MapProjector
-from ml.roadmap.segments import (
-    MapBuildConfig,
-    RoadMap,
-    bucket_tracks,
-    build_map,
-    fit_initial,
-    join_stats,
-    pin_joins,
-    refit_with_neighbours,
-)
 
 FloatArray = npt.NDArray[np.float64]
 MAPEVAL = Path(__file__).resolve().parents[2] / "shared" / "tools" / "mapeval"

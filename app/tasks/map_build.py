@@ -21,7 +21,9 @@ from app.runtime import MAP_CORRECTIONS, MAP_DOCUMENT, MAP_GEOJSON, MAP_PNG, ref
 from app.tasks.common import NPZ_MEDIA_TYPE, version_file
 from ml.drive_annotation import LABELS, REPORT
 from ml.geo import LocalFrame
+from ml.roadmap.align import build_map_aligned, join_stats
 from ml.roadmap.export import centreline_geojson
+from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
 from ml.roadmap.mapjson import map_json_bytes, road_map_to_json
 from ml.roadmap.plots import map_over_traces_png
@@ -34,7 +36,6 @@ from ml.roadmap.refine import (
     refine_labels,
     sampled_passes,
 )
-from ml.roadmap.segments import MapBuildConfig, build_map_aligned, join_stats
 from ml.track import read_track_csv
 
 MAP_SAMPLE_DT_S = 0.1  # smoothed tracks sampled densely: ~1 m apart at town speeds

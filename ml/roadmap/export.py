@@ -26,7 +26,7 @@ import numpy.typing as npt
 
 from ml.geo import LocalFrame
 from ml.roadmap.graph import Intersection, RoadId
-from ml.roadmap.segments import RoadMap
+from ml.roadmap.map import RoadMap
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -34,7 +34,7 @@ import numpy.typing as npt
 from ml.geo import LocalFrame
 from ml.poly import Poly
 from ml.roadmap.graph import Intersection, NodeIndex, RoadId, SegmentId, TurnId
-from ml.roadmap.segments import RoadMap, Segment, successors
+from ml.roadmap.map import RoadMap, Segment, successors
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -25,9 +25,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
 from ml.roadmap.graph import SegmentId, TurnId
+from ml.roadmap.map import RoadMap, successors
 from ml.roadmap.raster import AreaRaster, area_raster, ego_crop, route_layer
 from ml.roadmap.routing import Route
-from ml.roadmap.segments import RoadMap, successors
 
 FloatArray = npt.NDArray[np.float64]
 U8Array = npt.NDArray[np.uint8]
@@ -179,7 +179,7 @@ def plot_join_closeup(
     """Zoom on one node: its turns and roads with their 1 m samples and their end points.
 
     Starts are squares, ends circles: where segments join, an end and the next start sit on
-    one spot (pinned joins, ml.roadmap.segments.pin_joins); the title gives the largest gap.
+    one spot (pinned joins, ml.roadmap.align.pin_joins); the title gives the largest gap.
     """
     node_id = node_id or busiest_node(road_map)
     node = road_map.nodes.by_id(node_id)

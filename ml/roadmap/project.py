@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree  # type: ignore[import-untyped]
 
 from ml.geo import angle_diff_rad
 from ml.roadmap.graph import SegmentId
-from ml.roadmap.segments import RoadMap
+from ml.roadmap.map import RoadMap
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -30,7 +30,7 @@ Method, all vectorised over samples:
    events sit where traffic parts, past the centre on the roads driven out of a junction and
    before it on those driven in, pulled towards the busiest turns.
 7. ``realign_rounds`` times: every pass's slow GPS error is estimated against the roads
-   between these nodes (ml.roadmap.segments.align_passes, as the map build does, with a
+   between these nodes (ml.roadmap.align.align_passes, as the map build does, with a
    lower degree cap: ProposalConfig.realign_max_degree) and taken off, and 1-6 run again on
    the aligned passes. A pass whose slow error carries it 5-10 m off its road for a minute
    looks like a parting to every pass it leaves; aligned, it no longer does, and the passes
@@ -59,8 +59,9 @@ from scipy.sparse import coo_matrix  # type: ignore[import-untyped]
 from scipy.sparse.csgraph import connected_components  # type: ignore[import-untyped]
 from scipy.spatial import cKDTree  # type: ignore[import-untyped]
 
+from ml.roadmap.align import align_passes
+from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
-from ml.roadmap.segments import MapBuildConfig, align_passes
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -36,7 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ml.roadmap.graph import SegmentId
-from ml.roadmap.segments import RoadMap
+from ml.roadmap.map import RoadMap
 
 FloatArray = npt.NDArray[np.float64]
 U8Array = npt.NDArray[np.uint8]

@@ -2,7 +2,7 @@
 
 A phone's GPS error is slow (tens of seconds, metres): one drive's smoother cannot tell it
 from the road, so GPS-only labels keep most of it (issue 5: position RMS ~0.7 x the raw
-fixes'). The map build sees every drive at once: align_passes (ml.roadmap.segments)
+fixes'). The map build sees every drive at once: align_passes (ml.roadmap.align)
 estimates each pass's slow error as the part of its lateral residuals that all the segments
 it crosses share, where many other drives pin the road. Taking that estimate off the labels
 is the multi-drive consensus a single drive lacks (the drive world, 20 drives of 10 min,

@@ -17,8 +17,8 @@ import numpy as np
 
 from ml.geo import angle_diff_rad
 from ml.roadmap.graph import RoadId, SegmentId, TurnId
+from ml.roadmap.map import RoadMap, successors
 from ml.roadmap.project import MapProjector
-from ml.roadmap.segments import RoadMap, successors
 
 Maneuver = Literal["left", "right", "straight", "u-turn"]
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ml.roadmap.align import build_map
+from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import NodeIndex
-from ml.roadmap.segments import MapBuildConfig, RoadMap, build_map
+from ml.roadmap.map import RoadMap
 from tests.ml.roadmap.crossroads import ROUTES, drive, nodes
 
 

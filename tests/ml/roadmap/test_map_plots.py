@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ml.roadmap.map import RoadMap
 from ml.roadmap.plots import (
     busiest_node,
     map_over_traces_png,
@@ -13,7 +14,6 @@ from ml.roadmap.plots import (
 )
 from ml.roadmap.project import MapProjector
 from ml.roadmap.routing import plan_route
-from ml.roadmap.segments import RoadMap
 from tests.ml.roadmap.crossroads import LANE_M
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

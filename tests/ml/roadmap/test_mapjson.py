@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ml.geo import LocalFrame
+from ml.roadmap.map import RoadMap
 from ml.roadmap.mapjson import (
     FORMAT,
     VERSION,
@@ -18,7 +19,6 @@ from ml.roadmap.mapjson import (
 )
 from ml.roadmap.project import MapProjector
 from ml.roadmap.routing import plan_route
-from ml.roadmap.segments import RoadMap
 from tests.ml.roadmap.crossroads import LANE_M
 
 FRAME = LocalFrame(60.17, 24.94)

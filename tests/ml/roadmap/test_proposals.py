@@ -9,9 +9,10 @@ import math
 import numpy as np
 import pytest
 
+from ml.roadmap.align import align_passes, build_map
+from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
 from ml.roadmap.proposals import ProposalConfig, match_node_ids, propose_nodes
-from ml.roadmap.segments import MapBuildConfig, align_passes, build_map
 from tests.ml.roadmap.crossroads import ROUTES, drive, nodes
 
 GPS_SIGMA_M = 2.0  # smoothed phone GPS: ~2-3 m off the lane, slowly varying

@@ -7,6 +7,7 @@ import pytest
 
 from ml.poly import Poly
 from ml.roadmap.graph import Intersection, NodeIndex, RoadId
+from ml.roadmap.map import RoadMap, Segment
 from ml.roadmap.project import MapProjector
 from ml.roadmap.raster import (
     AreaRaster,
@@ -16,7 +17,6 @@ from ml.roadmap.raster import (
     route_layer,
 )
 from ml.roadmap.routing import plan_route
-from ml.roadmap.segments import RoadMap, Segment
 from tests.ml.roadmap.crossroads import LANE_M
 
 SIZE = 64

@@ -8,20 +8,13 @@ import numpy as np
 import pytest
 
 from ml.geo import LocalFrame
+from ml.roadmap.align import build_map, join_stats, pin_joins
 from ml.roadmap.export import centreline_geojson, centreline_lines_m
+from ml.roadmap.fit import MapBuildConfig, bucket_tracks, fit_initial, refit_with_neighbours
 from ml.roadmap.graph import Intersection, NodeIndex, RoadId, TurnId, merge_intersections
+from ml.roadmap.map import RoadMap
 from ml.roadmap.project import MapProjector, ProjectConfig
 from ml.roadmap.routing import NoRouteError, RouteConfig, plan_route, routing_graph
-from ml.roadmap.segments import (
-    MapBuildConfig,
-    RoadMap,
-    bucket_tracks,
-    build_map,
-    fit_initial,
-    join_stats,
-    pin_joins,
-    refit_with_neighbours,
-)
 from tests.ml.roadmap.crossroads import LANE_M, nodes
 
 W_C, C_E, C_N = RoadId("W", "C"), RoadId("C", "E"), RoadId("C", "N")
@@ -157,7 +150,7 @@ def test_segments_are_parametrised_by_arc_length(road_map: RoadMap) -> None:
 
 
 def test_build_is_deterministic(tracks: list[np.ndarray], config: MapBuildConfig) -> None:
-    from ml.roadmap.segments import build_map
+    from ml.roadmap.align import build_map
 
     a = build_map(tracks, NodeIndex.build(nodes()), config)
     b = build_map(tracks, NodeIndex.build(nodes()), config)
@@ -270,7 +263,7 @@ def test_centreline_pairs_directions_a_lane_apart_but_not_a_divided_road(
     )
     east = [_line_track(-half_sep_m, -215.0, 215.0, rng) for _ in range(3)]
     west = [_line_track(half_sep_m, 215.0, -215.0, rng) for _ in range(3)]
-    from ml.roadmap.segments import build_map
+    from ml.roadmap.align import build_map
 
     lines = centreline_lines_m(build_map(east + west, idx, MapBuildConfig()))
     assert len(lines) == n_lines
@@ -291,7 +284,7 @@ def test_centreline_with_junctions_ends_roads_at_them_and_links_a_merged_node() 
     idx = NodeIndex.build(junctions)
     assert len(idx.nodes) == 3
     tracks = [_line_track(-1.6, -215.0, 235.0, rng) for _ in range(3)]
-    from ml.roadmap.segments import build_map
+    from ml.roadmap.align import build_map
 
     road_map = build_map(tracks, idx, MapBuildConfig())
     lines = centreline_lines_m(road_map, junctions)
