@@ -1,4 +1,4 @@
-"""Training frames of a drive in one streaming decode pass (issue 5, item 6).
+"""Writing a drive's training frames in one streaming decode pass (issue 5, item 6).
 
 One pass over the video (PyAV, packet by packet, so memory stays bounded whatever the length):
 
@@ -16,6 +16,9 @@ at all (page cache + zero-copy into torch), while a 320x180 JPEG costs ~1 ms per
 per epoch on the loader's CPUs, and encoding them here would eat into the single pass's time
 budget (issue 5: <= 1.5x pure decode). The price is disk: 173 KB per 320x180 RGB frame,
 ~1 GB per 10-minute drive at 10 fps. Shards keep each file a bounded size for object storage.
+
+The reader (`FrameStore`) and the format's names live in `ml.data.frames`, apart from this
+writer, so reading frames for training imports neither PyAV nor OpenCV (issue 14).
 
 The output directory appears atomically (built under a temp name, then renamed) and is reused
 when it already holds the result for the same video bytes, start time and config.
@@ -40,7 +43,8 @@ from typing import IO, TYPE_CHECKING, Final
 import numpy as np
 import numpy.typing as npt
 
-from ml.sync import MotionConfig, MotionEstimator, MotionSeries
+from ml.data.frames import FORMAT_VERSION, INDEX, META, MOTION, DecodeStats, shard_name, size_dir
+from ml.motion import MotionConfig, MotionEstimator, MotionSeries
 
 if TYPE_CHECKING:
     from av.video.frame import VideoFrame
@@ -49,10 +53,6 @@ if TYPE_CHECKING:
 U8Array = npt.NDArray[np.uint8]
 FloatArray = npt.NDArray[np.float64]
 
-FORMAT_VERSION: Final = 1
-_META: Final = "meta.json"
-_INDEX: Final = "index.npz"
-_MOTION: Final = "motion.npz"
 _FINGERPRINT_BYTES: Final = 1 << 20
 _PROGRESS_FRAMES: Final = 300
 # A ring longer than the largest past offset by this much still holds the nearest frame.
@@ -98,25 +98,6 @@ class FramesError(ValueError):
         self.detail = detail
 
 
-@dataclass(frozen=True)
-class DecodeStats:
-    width_px: int
-    height_px: int
-    codec: str
-    rotation_deg: int  # display rotation (counter-clockwise); 180 is undone in stored frames
-    frames_decoded: int
-    frames_sampled: int
-    gray_frames_stored: int
-    corrupt_packets: int  # skipped; the decoder resynchronises at the next keyframe
-    frames_without_pts: int  # dropped: their time is unknown
-    frames_out_of_order: int  # pts not after the previous frame's: dropped
-    first_pts_s: float
-    last_pts_s: float
-    mean_fps: float
-    max_frame_gap_s: float  # longest pts step: dropped frames or a pause in recording
-    wall_s: float
-
-
 # --------------------------------------------------------------------------- writing
 
 
@@ -134,7 +115,7 @@ class _ShardWriter:
             raise ValueError(f"expected shape {self.shape}, got {arr.shape}")
         if self.count % self.shard_frames == 0:
             self.close()
-            self._fh = (self.folder / _shard_name(self.count // self.shard_frames)).open("wb")
+            self._fh = (self.folder / shard_name(self.count // self.shard_frames)).open("wb")
         assert self._fh is not None
         self._fh.write(np.ascontiguousarray(arr).tobytes())
         self.count += 1
@@ -144,14 +125,6 @@ class _ShardWriter:
         if self._fh is not None:
             self._fh.close()
             self._fh = None
-
-
-def _shard_name(i: int) -> str:
-    return f"{i:05d}.u8"
-
-
-def _size_dir(prefix: str, size_px: tuple[int, int]) -> str:
-    return f"{prefix}_{size_px[0]}x{size_px[1]}"
 
 
 @dataclass
@@ -222,12 +195,12 @@ class _Pass:
     def open(self) -> None:
         c = self.config
         self.rgb = [
-            _ShardWriter(self.tmp / _size_dir("rgb", s), (s[1], s[0], 3), c.shard_frames)
+            _ShardWriter(self.tmp / size_dir("rgb", s), (s[1], s[0], 3), c.shard_frames)
             for s in c.rgb_sizes_px
         ]
         gw, gh = c.gray_size_px
         self.gray = _ShardWriter(
-            self.tmp / _size_dir("gray", c.gray_size_px), (gh, gw), c.shard_frames
+            self.tmp / size_dir("gray", c.gray_size_px), (gh, gw), c.shard_frames
         )
         self.motion = MotionEstimator(c.motion)
 
@@ -315,7 +288,7 @@ def extract_frames(
     key = _input_key(config, video, start_s)
     if _existing_key(out_dir) == key:
         return out_dir
-    if out_dir.is_dir() and not (out_dir / _META).exists() and any(out_dir.iterdir()):
+    if out_dir.is_dir() and not (out_dir / META).exists() and any(out_dir.iterdir()):
         raise FileExistsError(f"{out_dir} holds something other than extracted frames")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
@@ -323,7 +296,7 @@ def extract_frames(
     try:
         stats, motion = _decode(config, video, start_s, tmp, on_progress)
         _write_meta(tmp, config, key, start_s, stats)
-        motion.save(tmp / _MOTION)
+        motion.save(tmp / MOTION)
         _replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -387,7 +360,7 @@ def _decode(
 def _write_index(state: _Pass) -> None:
     n = len(state.sample_t_s)
     k = len(state.config.past_offsets_s)
-    with (state.tmp / _INDEX).open("wb") as fh:
+    with (state.tmp / INDEX).open("wb") as fh:
         np.savez(
             fh,
             frame_no=np.asarray(state.sample_frame_no, dtype=np.int64),
@@ -410,7 +383,7 @@ def _write_meta(
         "stats": asdict(stats),
     }
     # meta.json is written last inside the temp dir: a directory with it is complete.
-    (tmp / _META).write_text(json.dumps(meta, indent=1, allow_nan=True))
+    (tmp / META).write_text(json.dumps(meta, indent=1, allow_nan=True))
 
 
 def _input_key(config: FramesConfig, video: Path, start_s: float) -> str:
@@ -429,7 +402,7 @@ def _input_key(config: FramesConfig, video: Path, start_s: float) -> str:
 
 def _existing_key(out_dir: Path) -> str | None:
     try:
-        meta = json.loads((out_dir / _META).read_text())
+        meta = json.loads((out_dir / META).read_text())
     except (OSError, ValueError):
         return None
     key = meta.get("key") if isinstance(meta, dict) else None
@@ -443,89 +416,3 @@ def _replace_dir(tmp: Path, out_dir: Path) -> None:
         out_dir.rename(old)
     tmp.rename(out_dir)
     shutil.rmtree(old, ignore_errors=True)
-
-
-# --------------------------------------------------------------------------- reading
-
-
-class FrameStore:
-    """Random access to a drive's training frames written by `extract_frames`.
-
-    store[i] -> (rgb HxWx3 uint8, gray_past KxH'xW' uint8, t_s) where K = len(past_offsets_s),
-    oldest last (the order of past_offsets_s). A past frame with no decoded frame within half
-    a sample period of its time (before the video's start, or across a recording gap) is all
-    zeros and False in `past_valid`. The RGB array is a read-only memmap view.
-    """
-
-    def __init__(self, root: Path, rgb_size_px: tuple[int, int] | None = None) -> None:
-        self.root = Path(root)
-        meta = json.loads((self.root / _META).read_text())
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"{root}: unsupported frames format {meta.get('format_version')!r}")
-        self.start_s = float(meta["start_s"])
-        self.config_json: dict[str, object] = meta["config"]
-        self.stats = DecodeStats(**meta["stats"])
-        sizes = [tuple(s) for s in meta["config"]["rgb_sizes_px"]]
-        size = rgb_size_px or sizes[0]
-        if size not in sizes:
-            raise KeyError(f"no RGB frames at {size}; stored sizes: {sizes}")
-        gray_size = tuple(meta["config"]["gray_size_px"])
-        shard_frames = int(meta["config"]["shard_frames"])
-        with np.load(self.root / _INDEX) as index:
-            self.frame_no = index["frame_no"]
-            self.t_s = index["t_s"]
-            self.past_idx = index["past_idx"]
-            self.past_dt_s = index["past_dt_s"]
-            self.gray_t_s = index["gray_t_s"]
-        # Before the video's start, or across a gap in the recording: no frame near the time.
-        tolerance_s = 0.5 / float(meta["config"]["sample_fps"])
-        with np.errstate(invalid="ignore"):
-            self.past_valid = (self.past_idx >= 0) & (np.abs(self.past_dt_s) <= tolerance_s)
-        w, h = size
-        gw, gh = gray_size
-        self._rgb = _ShardReader(self.root / _size_dir("rgb", (w, h)), (h, w, 3), shard_frames)
-        self._gray = _ShardReader(self.root / _size_dir("gray", (gw, gh)), (gh, gw), shard_frames)
-
-    def __len__(self) -> int:
-        return int(self.t_s.shape[0])
-
-    def __getitem__(self, i: int) -> tuple[U8Array, U8Array, float]:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"frame {i} out of range for {len(self)} frames")
-        i %= len(self)
-        past = np.stack(
-            [
-                self._gray[int(j)] if ok else np.zeros(self._gray.shape, dtype=np.uint8)
-                for j, ok in zip(self.past_idx[i], self.past_valid[i], strict=True)
-            ]
-        )
-        return self._rgb[i], past, float(self.t_s[i])
-
-    def gray(self, j: int) -> U8Array:
-        """Stored grayscale frame j (taken at gray_t_s[j])."""
-        return self._gray[j]
-
-    def motion(self) -> MotionSeries:
-        return MotionSeries.load(self.root / _MOTION)
-
-
-class _ShardReader:
-    def __init__(self, folder: Path, shape: tuple[int, ...], shard_frames: int) -> None:
-        self.folder, self.shape, self.shard_frames = folder, shape, shard_frames
-        self._maps: dict[int, np.memmap[tuple[int, ...], np.dtype[np.uint8]]] = {}
-        self._frame_bytes = math.prod(shape)
-
-    def __getitem__(self, i: int) -> U8Array:
-        shard, local = divmod(i, self.shard_frames)
-        mm = self._maps.get(shard)
-        if mm is None:
-            path = self.folder / _shard_name(shard)
-            count = path.stat().st_size // self._frame_bytes
-            mm = np.memmap(path, dtype=np.uint8, mode="r", shape=(count, *self.shape))
-            self._maps[shard] = mm
-        out: U8Array = mm[local]
-        return out
-
-
-def read_decode_stats(root: Path) -> DecodeStats:
-    return DecodeStats(**json.loads((Path(root) / _META).read_text())["stats"])

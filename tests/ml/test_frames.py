@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 
 from ml import frames as frames_mod
-from ml.frames import FramesConfig, FrameStore, extract_frames, read_decode_stats
-from ml.video import write_test_video
+from ml.data.frames import FrameStore, read_decode_stats
+from ml.frames import FramesConfig, extract_frames
+from ml.sim.synthetic_video import write_test_video
 
 START_S = 1_700_000_000.0
 LEVEL_PERIOD = 70  # > 2 s of frames at 30 fps, so the levels in any past window are distinct
