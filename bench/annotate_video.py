@@ -34,15 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ml.frames import FramesConfig, FrameStore, extract_frames
-from ml.gps import Track
-from ml.sync import (
-    SyncConfig,
-    estimate_offset,
-    render_synthetic_video,
-    synthetic_motion,
-    synthetic_track,
-)
+from ml.data.frames import FrameStore
+from ml.frames import FramesConfig, extract_frames
+from ml.sim.synthetic import synthetic_motion, synthetic_track
+from ml.sim.synthetic_video import render_synthetic_video
+from ml.sync import SyncConfig, estimate_offset
+from ml.track import Track
 
 _START_S = 1_700_000_000.0
 

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ml.data.frames import FrameStore
 from ml.drive_annotation import LABELS, REPORT, DriveAnnotationConfig, annotate_drive
-from ml.frames import FrameStore
 from ml.geo import LocalFrame, angle_diff_rad, world_to_ego
 from ml.gps import parse_gps
 from ml.sim.world import WorldConfig, simulate_world

@@ -7,9 +7,9 @@ OpenStreetMap ground truth shipped with the benchmark, cut to the roads the trip
     .venv/bin/python bench/map_chicago.py                          # truth nodes, RTS smoothing
     .venv/bin/python bench/map_chicago.py --nodes truth proposed --smooth rts linear
 
-Steps: every trip parsed by ml.gps.parse_gps (format mapconstruction_xyt, UTM 16N), projected
+Steps: every trip read by ml.roadmap.chicago.read_xyt (x y t lines, UTM 16N), projected
 into one LocalFrame, densified to ~1 m (``--smooth rts``: ml.annotate's RTS smoother on the
-~3 s fixes, or ``linear``: straight lines between fixes), nodes, ml.roadmap.segments.build_map,
+~3 s fixes, or ``linear``: straight lines between fixes), nodes, ml.roadmap.align.build_map,
 ml.roadmap.export.centreline_geojson, mapeval.
 
 Nodes (``--nodes``): ``truth`` = junctions (degree >= 3) of the ground truth cut to the driven
@@ -37,12 +37,15 @@ import numpy as np
 import numpy.typing as npt
 from pyproj import Transformer
 
-from ml.annotate import AnnotateConfig, CleanConfig, smooth_track
+from ml.annotate import AnnotateConfig, smooth_track
+from ml.clean import CleanConfig
 from ml.geo import LocalFrame
+from ml.roadmap.align import build_map, join_stats
 from ml.roadmap.chicago import CHICAGO_CRS, extract_trips, read_trips, write_truth_csv
 from ml.roadmap.export import centreline_geojson
+from ml.roadmap.fit import MapBuildConfig, drop_rare
 from ml.roadmap.graph import Intersection, NodeIndex
-from ml.roadmap.segments import MapBuildConfig, RoadMap, build_map, drop_rare, join_stats
+from ml.roadmap.map import RoadMap
 from ml.track import Track
 
 FloatArray = npt.NDArray[np.float64]

@@ -17,10 +17,12 @@ from typing import Any
 import numpy as np
 
 from ml.annotate import AnnotateConfig, annotation_report, label_frames, smooth_track
-from ml.frames import FramesConfig, FrameStore, extract_frames
-from ml.gps import Track, write_track_csv
+from ml.data.frames import FrameStore
+from ml.frames import FramesConfig, extract_frames
+from ml.motion import MotionConfig, MotionSeries
 from ml.plots import annotation_figure
-from ml.sync import MotionConfig, MotionSeries, SyncConfig, apply_offset, estimate_offset
+from ml.sync import SyncConfig, apply_offset, estimate_offset
+from ml.track import Track, write_track_csv
 
 REPORT = "report.json"
 LABELS = "labels.npz"

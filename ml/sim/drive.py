@@ -30,6 +30,7 @@ import numpy.typing as npt
 
 from ml.sim.phone_gps import GPS_WRITERS, GpsConfig, GpsSample, sample_gps, to_track
 from ml.sim.render import CameraConfig, Renderer, light_for
+from ml.sim.synthetic_video import DETERMINISTIC_X264_OPTIONS
 from ml.sim.town import Town
 from ml.sim.traffic import (
     VEHICLE_KINDS,
@@ -39,7 +40,6 @@ from ml.sim.traffic import (
     VehiclesNow,
     run_traffic,
 )
-from ml.video import DETERMINISTIC_X264_OPTIONS
 
 FloatArray = npt.NDArray[np.float64]
 HELSINKI_SUMMER = timezone(timedelta(hours=3))

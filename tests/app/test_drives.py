@@ -16,7 +16,7 @@ import pytest
 from app.config import Settings
 from app.storage import blob_key
 from app.tus import partial_paths
-from ml.video import write_test_video
+from ml.sim.synthetic_video import write_test_video
 from tests.conftest import CAMERA, FleetKeys, drive_body
 from tests.tus_helpers import assert_problem
 

@@ -23,7 +23,7 @@ import pytest
 
 from app.config import Settings
 from app.storage import blob_key
-from ml.video import write_test_video
+from ml.sim.synthetic_video import write_test_video
 from tests.conftest import FleetKeys, drive_body
 
 pytestmark = pytest.mark.slow

@@ -23,13 +23,13 @@ from urllib.request import url2pathname
 import httpx
 import pytest
 
-from app.cli import migrate
 from app.config import Settings
+from app.db import migrate
 from app.main import create_app
 from app.server import serve_in_thread
 from app.storage import blob_key
 from app.tus import WRITE_BUFFER_BYTES, partial_paths
-from ml.video import write_test_video
+from ml.sim.synthetic_video import write_test_video
 from tests.conftest import FleetKeys, drive_body, make_settings, new_fleet
 from tests.tus_helpers import assert_problem
 

@@ -28,7 +28,8 @@ from tusclient.uploader.uploader import Uploader
 from app.config import Settings
 from app.storage import blob_key, sha256_file
 from app.tus import partial_paths
-from ml.video import probe_video, write_test_video
+from ml.sim.synthetic_video import write_test_video
+from ml.video import probe_video
 from tests.conftest import FleetKeys, drive_body
 
 pytestmark = pytest.mark.slow

@@ -1,9 +1,9 @@
 """ml.annotate: cleaning, smoothing and labels (the speed/steering definition: test_trajectory).
 
-Ground-truth checks use the worlds of bench/annotate_gps.py (a generated drive with
-Gauss-Markov GPS error, and the real comma2k19 drive), so the bench prints what these
-tests assert. Bounds are the issue-5 targets where they are met and the measured figures
-(with margin) where they are not; see the comments.
+Ground-truth checks use the worlds of ml/sim/label_worlds.py (a generated drive with
+Gauss-Markov GPS error, and the real comma2k19 drive), whose scores bench/annotate_gps.py
+prints, so the bench prints what these tests assert. Bounds are the issue-5 targets where
+they are met and the measured figures (with margin) where they are not; see the comments.
 """
 
 import json
@@ -13,32 +13,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.annotate_gps import (
-    COMMA,
+from ml.annotate import SMOOTHERS, AnnotateConfig, Smoother, annotate_track
+from ml.clean import DROP_REASONS, CleanConfig, NoiseConfig, clean_fixes
+from ml.geo import LocalFrame, heading_rad_to_bearing_deg
+from ml.sim.label_worlds import (
+    COMMA_DRIVE,
     comma_pose_track,
     comma_world,
     label_ade_m,
     score,
     synthetic_world,
 )
-from ml.annotate import (
-    DROP_REASONS,
-    SMOOTHERS,
-    AnnotateConfig,
-    CleanConfig,
-    NoiseConfig,
-    PolySmoothConfig,
-    RtsConfig,
-    Smoother,
-    SmoothTrack,
-    annotate_track,
-    clean_fixes,
-)
-from ml.geo import LocalFrame, heading_rad_to_bearing_deg
+from ml.smooth import PolySmoothConfig, RtsConfig, SmoothTrack
 from ml.track import Track
 from ml.trajectory import TRAJ_STEPS, traj_to_speed_steering
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 T0 = 1_750_000_000.0
 
 
@@ -240,11 +229,11 @@ def test_rts_beats_polynomials_on_the_synthetic_drive() -> None:
 
 
 @pytest.fixture
-def comma() -> Path:
-    if not (SHARED / "comma2k19_example1_seg40").is_dir():
-        pytest.skip(f"shared data {SHARED} is absent")
-    assert COMMA.resolve() == (SHARED / "comma2k19_example1_seg40").resolve()
-    return COMMA
+def comma(shared_data: Path) -> Path:
+    drive_dir = shared_data / COMMA_DRIVE
+    if not drive_dir.is_dir():
+        pytest.skip(f"{drive_dir} is absent")
+    return drive_dir
 
 
 # Measured (bench/annotate_gps.py, RTS): u-blox raw 2.09 m -> 1.90 m, heading median
@@ -257,7 +246,7 @@ def comma() -> Path:
 def test_comma2k19_against_fused_pose(
     comma: Path, receiver: str, pos_ratio: float, heading_deg: float, speed_mps: float, ade_m: float
 ) -> None:
-    figures = score(comma_world(receiver), AnnotateConfig())
+    figures = score(comma_world(comma, receiver), AnnotateConfig())
     assert figures["pos_rms_m"] <= pos_ratio * figures["raw_rms_m"]
     assert figures["heading_med_deg"] <= heading_deg
     assert figures["speed_mae_mps"] <= speed_mps
@@ -270,10 +259,10 @@ def test_comma2k19_phone_labels_match_fused_pose_labels(comma: Path) -> None:
 
     Measured: u-blox 0.15 m, phone (qcom) 2.1 m ADE.
     """
-    world = comma_world("ublox")
-    pose_labels, _ = annotate_track(comma_pose_track(), world.frame_t_s)
+    world = comma_world(comma, "ublox")
+    pose_labels, _ = annotate_track(comma_pose_track(comma), world.frame_t_s)
     for receiver, bound_m in (("ublox", 0.5), ("qcom", 3.0)):
-        labels, _ = annotate_track(comma_world(receiver).track, world.frame_t_s)
+        labels, _ = annotate_track(comma_world(comma, receiver).track, world.frame_t_s)
         ade, n = label_ade_m(labels, pose_labels)
         assert n > 800 and ade <= bound_m, (receiver, ade)
 

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ml.data.frames import FrameStore
 from ml.drive_annotation import FIGURE, LABELS, REPORT, DriveAnnotationConfig, annotate_drive
-from ml.frames import FrameStore
 from ml.gps import track_from_mp4
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"

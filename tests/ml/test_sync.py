@@ -21,19 +21,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ml.frames import FramesConfig, FrameStore, extract_frames
-from ml.gps import Track, track_from_mp4
-from ml.sync import (
-    MotionConfig,
-    MotionSeries,
-    SyncConfig,
-    SyntheticMotion,
-    apply_offset,
-    estimate_offset,
-    render_synthetic_video,
-    synthetic_motion,
-    synthetic_track,
-)
+from ml.data.frames import FrameStore
+from ml.frames import FramesConfig, extract_frames
+from ml.gps import track_from_mp4
+from ml.motion import MotionConfig, MotionSeries
+from ml.sim.synthetic import SyntheticMotion, synthetic_motion, synthetic_track
+from ml.sim.synthetic_video import render_synthetic_video
+from ml.sync import SyncConfig, apply_offset, estimate_offset
+from ml.track import Track
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 GOPRO_DIR = SHARED_DATA / "gopro_gpmf_walk"

@@ -16,6 +16,7 @@ import av
 import numpy as np
 import pytest
 
+from ml.sim.synthetic_video import write_test_video
 from ml.video import (
     ACCEPTED_CODECS,
     VIDEO_ERROR_CODES,
@@ -24,7 +25,6 @@ from ml.video import (
     VideoLimits,
     probe_video,
     sniff_video_container,
-    write_test_video,
 )
 
 if TYPE_CHECKING:
