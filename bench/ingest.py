@@ -43,12 +43,11 @@ import httpx
 import numpy as np
 
 from app.auth import create_key, get_or_create_fleet
-from app.cli import migrate
 from app.config import Settings
-from app.db import make_engine, make_sessionmaker, session_scope
+from app.db import make_engine, make_sessionmaker, migrate, session_scope
 from app.models import Role
 from app.storage import sha256_file
-from ml.video import write_test_video
+from ml.sim.synthetic_video import write_test_video
 
 MIB = 1 << 20
 MB = 1_000_000

@@ -5,13 +5,14 @@
 
 Real parts throughout: `navloc worker` processes (concurrency 1 each), a fresh data directory
 and database (SQLite in the data directory unless --database-url names a server, in which case
-a throwaway database is created on it), the filesystem broker and our own redis-server.
+a throwaway database is created on it), the filesystem broker and our own redis-server
+(bench/common.py).
 
-Throughput: --jobs `test.write` jobs with steps=0 (a claim, one tiny artifact file and row, a
-fenced finish) are enqueued in one transaction; the clock runs from before the commit to the
-moment the database shows all of them succeeded. Workers run with the shipped defaults, except
-the redispatch delay, which is left at its default (30 s) so duplicates from re-sending don't
-count as throughput.
+Throughput: --jobs `bench.work` jobs (bench/job_kinds.py) with steps=0 (a claim, one tiny
+artifact file and row, a fenced finish) are enqueued in one transaction; the clock runs from
+before the commit to the moment the database shows all of them succeeded. Workers run with the
+shipped defaults, except the redispatch delay, which is left at its default (30 s) so
+duplicates from re-sending don't count as throughput.
 
 Recovery: workers run with lease 3 s, heartbeat 0.5 s, sweep 0.5 s. A 10 s job starts; once it
 reports progress, the worker running it is killed (kill -9 of its process group). The figure is
@@ -20,6 +21,7 @@ set by the claim), as a ratio to lease + sweep interval. Target: <= 1.2 (median 
 """
 
 import argparse
+import functools
 import shutil
 import socket
 import statistics
@@ -37,18 +39,21 @@ sys.path.insert(0, str(REPO_ROOT))
 from app.auth import get_or_create_fleet  # noqa: E402
 from app.db import migrate, session_scope  # noqa: E402
 from app.jobs import JobSpec  # noqa: E402
-from tests.jobs_helpers import (  # noqa: E402
+from app.models import Job  # noqa: E402
+from bench.common import (  # noqa: E402
     HEARTBEAT_S,
     LEASE_S,
     SWEEP_S,
     Jobs,
     RedisServer,
     WorkerPool,
+    create_pg_database,
+    drop_pg_database,
     fast_settings,
     make_worker,
     wait_for,
 )
-from tests.pg import create_pg_database, drop_pg_database  # noqa: E402
+from bench.job_kinds import WORK_KIND  # noqa: E402
 
 TARGET = 1.2
 
@@ -125,36 +130,33 @@ class Bench:
         with self.pool(2) as pool:
             for _ in range(trials):
                 [job_id] = self.jobs.enqueue(*self._specs(1, 100, 0.1))
-                job = wait_for(
-                    lambda j=job_id: (
-                        (x := self.jobs.get(j)).status == "running" and x.progress > 0 and x
-                    ),
-                    60,
-                    0.02,
-                    "the job to run",
-                )
+                running = functools.partial(self._running_with_progress, job_id)
+                job = wait_for(running, 60, 0.02, "the job to run")
                 pid = int(str(job.worker_id).rsplit(":", 1)[1])
                 [victim] = [w for w in pool.workers if pid in w.pool_pids()]
                 killed_at = datetime.now(UTC)
                 victim.kill()
-                again = wait_for(
-                    lambda j=job_id: (
-                        (x := self.jobs.get(j)).attempts >= 2 and x.started_at is not None and x
-                    ),
-                    60,
-                    0.02,
-                    "the job to run again",
-                )
+                restarted = functools.partial(self._restarted, job_id)
+                again = wait_for(restarted, 60, 0.02, "the job to run again")
                 assert again.started_at is not None
                 out.append((again.started_at - killed_at).total_seconds())
                 self.jobs.wait_finished([job_id], 60)
                 victim.start().wait_ready()
         return out
 
+    def _running_with_progress(self, job_id: str) -> Job | None:
+        job = self.jobs.get(job_id)
+        return job if job.status == "running" and job.progress > 0 else None
+
+    def _restarted(self, job_id: str) -> Job | None:
+        """The job once a second attempt has started (claimed by another worker)."""
+        job = self.jobs.get(job_id)
+        return job if job.attempts >= 2 and job.started_at is not None else None
+
     def _specs(self, n: int, steps: int, step_s: float = 0.0) -> list[JobSpec]:
         return [
             JobSpec(
-                kind="test.write",
+                kind=WORK_KIND,
                 fleet_id=self.fleet_id,
                 payload={"steps": steps, "step_s": step_s},
             )

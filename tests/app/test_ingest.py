@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from app.cli import migrate
 from app.config import Settings
+from app.db import migrate
 from app.main import create_app
 from app.models import Blob
 from app.server import serve_in_thread
-from ml.video import write_test_video
+from ml.sim.synthetic_video import write_test_video
 from tests import tus_helpers as tus
 from tests.conftest import FleetKeys, drive_body, make_settings, new_fleet
 
@@ -258,7 +258,6 @@ def test_every_gps_format_uploads(http: httpx.Client, fleet: FleetKeys, shared_d
         trip = zf.read(next(n for n in zf.namelist() if n.endswith("trip_1.txt")))
     cases = [
         ((misc / "gpxpy_around-visnjan-with-car.gpx").read_bytes(), "gpx", 104),
-        (trip, "mapconstruction_xyt", 102),
         (geojson, "geojson", len(barefoot)),
         (csv.encode(), "csv", len(qcom)),
     ]
@@ -271,18 +270,19 @@ def test_every_gps_format_uploads(http: httpx.Client, fleet: FleetKeys, shared_d
         drive = http.get(f"/v1/drives/{drive_id}", headers=fleet.headers()).json()
         assert (drive["track"]["source"], drive["track"]["points"]) == (fmt, points)
         assert drive["files"][0]["info"]["points"] == points
+    # The Chicago benchmark's x y t trips are benchmark input, not a phone format (issue 14).
+    refused = tus.upload(http, fleet.headers(), _new_drive(http, fleet), "gps", trip, "trip_1.txt")
+    _assert_problem(refused, 415, "not_a_gps_file")
 
 
 def test_the_upload_that_completes_a_drive_records_its_annotation_job(
-    http: httpx.Client,
-    fleet: FleetKeys,
-    small_mp4: bytes,
-    settings: Settings,
-    monkeypatch: pytest.MonkeyPatch,
+    http: httpx.Client, fleet: FleetKeys, small_mp4: bytes, settings: Settings
 ) -> None:
+    import app.tasks  # noqa: F401  (registers the real handlers, as a worker does)
     from app.db import make_engine, make_sessionmaker, session_scope
-    from app.jobs import HANDLERS, HandlerInfo
+    from app.jobs import JobQueue, JobRunner, make_celery
     from app.models import Job
+    from app.storage import storage_from_settings
 
     factory = make_sessionmaker(make_engine(settings.resolved_database_url))
 
@@ -291,8 +291,6 @@ def test_the_upload_that_completes_a_drive_records_its_annotation_job(
             rows = session.scalars(select(Job).where(Job.drive_id == drive_id)).all()
             return [(j.kind, j.payload) for j in rows]
 
-    # Until the annotation issue lands its handler, register one so the outbox is live.
-    monkeypatch.setitem(HANDLERS, "annotate.drive", HandlerInfo(lambda ctx: None, "cpu"))
     drive_id = _new_drive(http, fleet)
     assert (
         tus.upload(http, fleet.headers(), drive_id, "video", small_mp4, "v.mp4").status_code == 204
@@ -305,3 +303,28 @@ def test_the_upload_that_completes_a_drive_records_its_annotation_job(
     # The same GPS again changes nothing: no second annotation job.
     assert tus.upload(http, fleet.headers(), drive_id, "gps", GOOD_GPX, "g.gpx").status_code == 204
     assert len(jobs_of_drive()) == 1
+
+    # The recorded job is the real one: a worker's runner takes it and annotates the drive.
+    with session_scope(factory) as session:
+        job_id = session.scalars(select(Job.id).where(Job.drive_id == drive_id)).one()
+    queue = JobQueue(settings, factory, make_celery(settings))
+    status = JobRunner(queue, storage_from_settings(settings)).run(job_id)
+    drive = http.get(f"/v1/drives/{drive_id}", headers=fleet.headers()).json()
+    assert (status, drive["state"]) == ("succeeded", "annotated"), drive["annotation"]
+    summary = drive["annotation"]
+    # 1 s of video sampled at 10 fps, every frame inside the 10 s track with its 7 s future.
+    assert (summary["frames"], summary["frames_labelled"], summary["frames_future_valid"]) == (
+        10,
+        10,
+        10,
+    )
+    # Ten fixes cannot fix a clock offset: it is flagged, and nothing is applied.
+    assert summary["clock_offset_confident"] is False
+    assert summary["clock_offset_applied_s"] == 0.0
+    assert {"labels.npz", "report.json", "annotation.png"} <= set(summary["artifacts"])
+    labels = http.get(f"/v1/drives/{drive_id}/labels", headers=fleet.headers())
+    assert labels.status_code == 200
+    assert labels.headers["Navloc-Labels-Source"] == "gps"
+    assert np.load(io.BytesIO(labels.content))["frame_index"].tolist() == list(range(10))
+    # Delivered twice (a duplicate message): the second delivery finds nothing to claim.
+    assert JobRunner(queue, storage_from_settings(settings)).run(job_id) is None
