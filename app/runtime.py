@@ -10,7 +10,7 @@ import json
 import threading
 from dataclasses import dataclass
 
-import networkx as nx  # type: ignore[import-untyped]
+import networkx as nx
 
 from app.storage import Storage
 from ml.geo import LocalFrame, bearing_deg_to_heading_rad

@@ -195,7 +195,7 @@ def lane_distance_m(road_map: RoadMap, world: World, min_traversals: int = 1) ->
     driven on a two-lane one-way road, a floor no map built from this car could beat. Turn
     segments are left out (no truth for junction interiors).
     """
-    from scipy.spatial import cKDTree  # type: ignore[import-untyped]
+    from scipy.spatial import cKDTree
 
     pts = np.concatenate(world.true_xy_m)
     heading = np.concatenate(world.true_heading_rad)

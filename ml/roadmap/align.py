@@ -112,7 +112,7 @@ class _Rows:
 
     def matrix(self, n_unknowns: int) -> tuple[Any, FloatArray]:
         """(A as a scipy CSR matrix, b)."""
-        from scipy.sparse import csr_matrix  # type: ignore[import-untyped]
+        from scipy.sparse import csr_matrix
 
         a = csr_matrix(
             (np.concatenate(self.vals), (np.concatenate(self.rows), np.concatenate(self.cols))),
@@ -126,7 +126,7 @@ def _solve_spd(normal: Any, rhs: FloatArray) -> FloatArray:
     row). SuperLU told so (symmetric ordering, no pivoting off the diagonal): partial pivoting
     would undo the fill-reducing order; at 350 km of traces (48k unknowns) 0.4 s instead of
     5 s per solve, the same solution to 1e-10 m."""
-    from scipy.sparse.linalg import splu  # type: ignore[import-untyped]
+    from scipy.sparse.linalg import splu
 
     factor = splu(
         normal, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
@@ -183,7 +183,7 @@ def _observation_rows(
 ) -> int:
     """Lateral residuals of the passes from their segment's fit, and the segments' own
     corrections (knots after the tracks' 2 * knots.n); -> the number of unknowns."""
-    from scipy.spatial import cKDTree  # type: ignore[import-untyped]
+    from scipy.spatial import cKDTree
 
     stride = max(round(0.5 / config.track_dt_s), 1)  # a residual every ~0.5 s is plenty
     noise = config.align_noise_m

@@ -90,7 +90,7 @@ def test_chicago_trip_is_not_an_upload_format() -> None:
 
 def test_chicago_trips_lie_on_the_truth_map() -> None:
     """Trips and truth share the CRS: fixes are metres from OSM vertices (not km: wrong zone)."""
-    from scipy.spatial import cKDTree  # type: ignore[import-untyped]
+    from scipy.spatial import cKDTree
 
     truth = read_truth_graph(MAPS_ZIP)
     assert (truth.vertex_ids.size, truth.edges.shape[0]) == (9429, 11801)

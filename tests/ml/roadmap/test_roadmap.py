@@ -406,7 +406,7 @@ def _winding_drives() -> tuple[np.ndarray, NodeIndex, list[np.ndarray]]:
 def test_a_long_road_keeps_its_corners() -> None:
     # Degree grows with length (one per 20 m); capped at 16, a 510 m road with two 25 m
     # corners was cut by 4.8 m there (issue 6's long drive-world roads: lane p95 2.52 m).
-    from scipy.spatial import cKDTree  # type: ignore[import-untyped]
+    from scipy.spatial import cKDTree
 
     lane, idx, tracks = _winding_drives()
     tree = cKDTree(lane)
