@@ -34,8 +34,8 @@ import numpy as np
 import numpy.typing as npt
 
 from ml.poly import fit_poly
+from ml.roadmap.map import RoadMap
 from ml.roadmap.project import MapProjector, ProjectConfig
-from ml.roadmap.segments import RoadMap
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -351,18 +351,30 @@ class SmoothConfig:
     gap the pose runs on that long, then holds); max_project_m: a response farther than this
     from every segment is an outlier and dropped; snap_heading: the heading is the segment's
     tangent even when the net gave one (the road's direction is exact where the net's is
-    noisy; the net's still chooses the direction of travel among the segments).
+    noisy; the net's still chooses the direction of travel among the segments);
+    robust_*: Huber reweighting rounds, threshold (in robust stds) and the least std (m).
+
+    Degree 1 over 4 s by default: a causal fit is read at its window's end, where a line's
+    variance is about 4 / n of one point's and a parabola's 9 / n, so on noisy dots a
+    parabola over a few seconds is worse than no smoothing (measured on the test curve:
+    mean error after projection 3.5 m; line over 4 s 1.5 m, parabola 2.6 m). A line lags
+    behind an acceleration of a m/s^2 by about a T^2 / 12 (1.3 m for 1 m/s^2 over 4 s).
     """
 
-    window_s: float = 3.0
-    degree: int = 2
+    window_s: float = 4.0
+    degree: int = 1
     min_points: int = 3
     max_extrapolate_s: float = 2.0
     max_project_m: float = 30.0
     snap_heading: bool = True
     max_heading_diff_rad: float = math.radians(60.0)
+    robust_rounds: int = 2
+    robust_k: float = 2.0
+    robust_min_scale_m: float = 2.0
 
     def __post_init__(self) -> None:
+        if not (self.robust_rounds >= 0 and self.robust_k > 0 and self.robust_min_scale_m > 0):
+            raise ValueError(f"invalid SmoothConfig robust settings {self}")
         if not (self.window_s > 0 and self.degree >= 0 and self.min_points >= 1):
             raise ValueError(f"invalid SmoothConfig {self}")
         if not (self.max_extrapolate_s >= 0 and self.max_project_m > 0):
@@ -421,15 +433,30 @@ def project_onto_map(
 
 
 def _causal_fit(
-    t_s: FloatArray, xy_m: FloatArray, t_query_s: float, degree: int
+    t_s: FloatArray,
+    xy_m: FloatArray,
+    t_query_s: float,
+    degree: int,
+    robust_rounds: int,
+    robust_k: float,
+    min_scale_m: float,
 ) -> tuple[FloatArray, FloatArray]:
     """Least-squares x(t), y(t) of the given degree (lowered to fit the points) evaluated at
-    t_query_s: (position (2,), velocity (2,) in m/s)."""
-    distinct = np.unique(t_s).size
-    deg = min(degree, distinct - 1)
+    t_query_s: (position (2,), velocity (2,) in m/s).
+
+    Huber reweighting (robust_rounds rounds): a net's misplaced dot is metres to hundreds of
+    metres off, and one such point would drag a plain least-squares fit over its window.
+    """
+    deg = min(degree, np.unique(t_s).size - 1)
     if deg <= 0:
-        return np.mean(xy_m, axis=0), np.zeros(2)
-    poly = fit_poly(t_s, xy_m, deg)
+        return np.median(xy_m, axis=0), np.zeros(2)
+    w = np.ones(t_s.size)
+    poly = fit_poly(t_s, xy_m, deg, weights=w)
+    for _ in range(robust_rounds):
+        r = np.hypot(*(xy_m - poly(t_s)).T)
+        scale = max(1.4826 * float(np.median(r)), min_scale_m)
+        w = np.minimum(1.0, robust_k * scale / np.maximum(r, 1e-12))
+        poly = fit_poly(t_s, xy_m, deg, weights=w)
     return poly(t_query_s), poly(t_query_s, derivative=1)
 
 
@@ -477,7 +504,15 @@ def project_and_smooth(
         if window.size < cfg.min_points:
             window = resp[max(last - cfg.min_points, 0) : last]
         t_eval = min(t[i], float(t[window[-1]]) + cfg.max_extrapolate_s)
-        pos, vel = _causal_fit(t[window], on_map.xy_m[window], t_eval, cfg.degree)
+        pos, vel = _causal_fit(
+            t[window],
+            on_map.xy_m[window],
+            t_eval,
+            cfg.degree,
+            cfg.robust_rounds,
+            cfg.robust_k,
+            cfg.robust_min_scale_m,
+        )
         out_xy[i] = pos
         speed = float(np.hypot(*vel))
         if speed > 0.5:  # moving: the fit's direction of travel picks the road's direction
