@@ -1,4 +1,5 @@
-"""ORM tables: fleets and keys, drives and uploads, jobs, areas and their map versions."""
+"""ORM tables: fleets and keys, drives, their uploads and annotations, jobs, areas and their
+map versions."""
 
 import enum
 import uuid
@@ -176,6 +177,35 @@ class DriveFile(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
     drive: Mapped[Drive] = relationship(back_populates="files")
+
+
+class DriveAnnotation(Base):
+    """One stored annotation of a drive: where its frames and labels are, and their shape.
+
+    A re-annotation adds version n+1 and never rewrites n, so a model trained on version n
+    still names the frames it read (issue 14). The keys are storage keys: `frames_key` is the
+    prefix under which the frames folder's files lie (`<frames_key>/meta.json`, ...).
+    """
+
+    __tablename__ = "drive_annotations"
+    __table_args__ = (UniqueConstraint("drive_id", "version"),)
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    drive_id: Mapped[str] = mapped_column(ForeignKey("drives.id", ondelete="CASCADE"), index=True)
+    version: Mapped[int] = mapped_column()  # 1, 2, ... per drive
+    job_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    frames_key: Mapped[str] = mapped_column(String(300))
+    labels_key: Mapped[str] = mapped_column(String(300))
+    labels_sha256: Mapped[str] = mapped_column(String(64))
+    report_key: Mapped[str] = mapped_column(String(300))
+    frame_count: Mapped[int] = mapped_column()
+    sample_fps: Mapped[float] = mapped_column(Float)
+    # {"rgb_px": [[w, h], ...], "gray_px": [w, h]}: the stored resolutions of the frames.
+    sizes: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # The annotate step's input key (sha256 of config + video + track) and its config.
+    input_key: Mapped[str] = mapped_column(String(64))
+    config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
 class Upload(Base):
