@@ -389,3 +389,64 @@ class MapVersion(Base):
     drive_ids: Mapped[list[str]] = mapped_column(JSON, default=list)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     activated_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+
+class ModelState(enum.StrEnum):
+    training = "training"
+    candidate = "candidate"
+    active = "active"
+    retired = "retired"
+    failed = "failed"
+
+
+class ModelVersion(Base):
+    """A trained net of an area, tied to the map version it learned (issue 17).
+
+    Immutable once trained except for its state and evaluation; at most one active per
+    (area, kind), enforced by the partial unique index.
+    """
+
+    __tablename__ = "model_versions"
+    __table_args__ = (
+        UniqueConstraint("area_id", "kind", "version"),
+        Index(
+            "uq_model_versions_active_area_kind",
+            "area_id",
+            "kind",
+            unique=True,
+            sqlite_where=text("state = 'active'"),
+            postgresql_where=text("state = 'active'"),
+        ),
+    )
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    fleet_id: Mapped[str] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"), index=True)
+    area_id: Mapped[str] = mapped_column(ForeignKey("areas.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(16))  # localizer | navigator
+    config_name: Mapped[str] = mapped_column(String(100))
+    version: Mapped[int] = mapped_column()  # 1, 2, ... per (area, kind)
+    state: Mapped[str] = mapped_column(String(16), default=ModelState.training.value, index=True)
+    map_version_id: Mapped[str | None] = mapped_column(
+        ForeignKey("map_versions.id", ondelete="SET NULL"), nullable=True
+    )
+    map_version: Mapped[int] = mapped_column()  # the map version number it learned
+    # What the training job runs: TrainConfig fields, kept so a retrain can repeat it.
+    train_config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    train_job_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    eval_job_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    drive_ids: Mapped[list[str]] = mapped_column(JSON, default=list)
+    # drive id -> {"split": train|test, "labels_sha256": ..., "labels_source": gps|map}
+    annotation_versions: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # name (checkpoint, onnx, config, metrics) -> {storage_key, sha256, size_bytes, media_type}
+    files: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)  # training's own
+    # Shadow evaluation: the candidate and the then-active model on the same held-out drives.
+    evaluation: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    # The model this one replaced when promoted: where a rollback goes back to.
+    previous_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    created_by: Mapped[str | None] = mapped_column(String(32), nullable=True)  # api key id
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    promoted_by: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    promoted_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
