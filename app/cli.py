@@ -232,6 +232,15 @@ def _register_simulate() -> None:
 _register_simulate()
 
 
+def _register_map() -> None:
+    from app.map_cli import map_app
+
+    app.add_typer(map_app, name="map")
+
+
+_register_map()
+
+
 def main() -> None:
     app()
 
