@@ -74,6 +74,9 @@ class NavigateConfig:
     rgb_size_px: tuple[int, int] | None = None  # (W, H) stored size; None: the first stored
     road_width_m: float = 3.0
     min_run_frames: int = 3  # a segment matched for fewer consecutive frames is a flicker
+    # Keep every k-th usable frame: at 5 frames/s neighbours are near duplicates, so a bench
+    # or a quick run sees the same variety from fewer examples (not counted as dropped).
+    frame_stride: int = 1
 
     def __post_init__(self) -> None:
         if self.location not in LOCATIONS:
@@ -82,6 +85,8 @@ class NavigateConfig:
             raise ValueError("crop_px must be >= 8")
         if self.road_width_m <= 0 or self.min_run_frames < 1:
             raise ValueError("road_width_m must be > 0 and min_run_frames >= 1")
+        if self.frame_stride < 1:
+            raise ValueError("frame_stride must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -329,7 +334,7 @@ class NavigateDataset:
             centre = np.stack((est.x_m, est.y_m, est.heading_rad), axis=1)
             no_estimate = int((usable & ~est.valid).sum())
             usable = usable & est.valid
-        rows = np.flatnonzero(usable)
+        rows = np.flatnonzero(usable)[:: self.config.frame_stride]
         # Half the crop's diagonal: a crop at any heading stays inside its route layer.
         half_m = self.config.crop_px * math.sqrt(0.5) / self.all_roads.px_per_m + 2.0
         layers: dict[int, AreaRaster] = {}
