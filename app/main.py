@@ -15,11 +15,12 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
 from starlette.routing import BaseRoute
 
+from app.access import install_problem_openapi
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers
 from app.jobs import JobQueue, make_celery
-from app.routes import areas, drives, health, jobs, keys, uploads
+from app.routes import areas, drives, health, jobs, keys, models, uploads
 from app.runtime import MapCache
 from app.storage import storage_from_settings
 from app.sweep import sweep_expired_uploads
@@ -115,8 +116,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_headers=["*"],
             expose_headers=TUS_EXPOSED_HEADERS,
         )
-    for module in (health, keys, drives, uploads, jobs, areas):
+    for module in (health, keys, drives, uploads, jobs, areas, models):
         app.include_router(module.router)
+    install_problem_openapi(app, iter_api_routes(app.routes))
     return app
 
 

@@ -359,3 +359,95 @@ class CollectionPlanRead(BaseModel):
     undercovered_turns: int = Field(description="Turns still below min_crossings after it.")
     drives: list[list[str]] = Field(description="Per drive, the node sequence to drive through.")
     coverage: list[TurnCoverage]
+
+
+# --------------------------------------------------------------------------- models (issue 17)
+
+ModelKind = Literal["localizer", "navigator"]
+ModelStateName = Literal["training", "candidate", "active", "retired", "failed"]
+OptionScalar = str | int | float | bool
+
+
+class TrainConfigIn(BaseModel):
+    """One net to train: its kind, a name for the registry, and the trainer's settings."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: ModelKind
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,100}$", description="Config name, e.g. ours2.")
+    task_options: dict[str, OptionScalar] = Field(
+        default_factory=dict, description="The net's options (ml/tasks/<kind>.py)."
+    )
+    steps: int = Field(200, ge=1, le=1_000_000)
+    batch_size: int = Field(16, ge=1, le=1024)
+    lr: float = Field(1e-3, gt=0, le=1)
+    seed: int = Field(0, ge=0)
+
+
+class TrainRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    configs: list[TrainConfigIn] = Field(min_length=1, max_length=8)
+    drive_ids: list[str] | None = Field(
+        None,
+        max_length=10_000,
+        description="Drives to learn from; null: every drive of the active map version.",
+    )
+    budget_s: float | None = Field(
+        None, gt=0, le=7 * 24 * 3600, description="Wall-clock budget of each training run."
+    )
+
+
+class HeadlineRead(BaseModel):
+    metric: str = Field(description="The area's headline metric for this kind; lower is better.")
+    candidate: float | None
+    active: float | None = Field(description="The active model's, on the same drives.")
+    active_model_id: str | None
+
+
+class ModelFileRead(BaseModel):
+    name: str
+    sha256: str
+    size_bytes: int
+    media_type: str
+
+
+class ModelVersionRead(BaseModel):
+    id: str
+    area_id: str
+    kind: ModelKind
+    config_name: str
+    version: int
+    state: ModelStateName
+    map_version: int = Field(description="The map version it learned.")
+    active_map_version: int | None
+    stale: bool = Field(description="The area's active map is newer than the one it learned.")
+    train_config: dict[str, Any]
+    train_job_id: str | None
+    eval_job_id: str | None
+    drive_ids: list[str]
+    annotation_versions: dict[str, Any] = Field(
+        description="Per drive: split, and which labels (sha256, gps or map) it learned."
+    )
+    files: list[ModelFileRead]
+    metrics: dict[str, Any]
+    evaluation: dict[str, Any] | None
+    headline: HeadlineRead | None
+    error: str | None
+    previous_id: str | None
+    created_by: str | None
+    created_at: datetime
+    promoted_by: str | None
+    promoted_at: datetime | None
+
+
+class TrainQueued(BaseModel):
+    models: list[ModelVersionRead]
+    jobs: list[JobRead]
+
+
+class PromoteIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    force: bool = Field(False, description="Promote even when worse than the active model.")
+    reason: str = Field("", max_length=500, description="Logged with the promotion.")
