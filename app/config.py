@@ -90,11 +90,27 @@ class Settings(BaseSettings):
         2.0, description="Delay before a failed attempt runs again (doubles each attempt)."
     )
 
+    cache_url: str = Field(
+        "",
+        description="Redis URL for driver sessions (/v1/localize smoothing, /v1/navigate "
+        "history), shared by every API worker; empty: in-process (one worker).",
+    )
+    inference_backend: str = Field(
+        "torch", description="How the API runs models: torch, or onnx (onnxruntime)."
+    )
+
     @field_validator("tus_max_size_bytes", "upload_expiry_s")
     @classmethod
     def _positive(cls, value: int) -> int:
         if value <= 0:
             raise ValueError("must be > 0")
+        return value
+
+    @field_validator("inference_backend")
+    @classmethod
+    def _backend(cls, value: str) -> str:
+        if value not in ("torch", "onnx"):
+            raise ValueError("must be torch or onnx")
         return value
 
     @cached_property
