@@ -7,12 +7,66 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 log = logging.getLogger(__name__)
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 PROBLEM_BASE = "https://navloc.dev/problems/"
+PROBLEM_SCHEMA = "Problem"
+
+
+class FieldErrorRead(BaseModel):
+    field: str = Field(description="Where: location and name, dotted (body.camera.fps).")
+    message: str
+
+
+class ProblemRead(BaseModel):
+    """The body of every 4xx (RFC 9457 problem+json with the project's code and fix)."""
+
+    type: str
+    title: str
+    status: int
+    detail: str = Field(description="What is wrong, for people.")
+    instance: str = Field(description="The request path.")
+    code: str = Field(description="Stable machine-readable code, e.g. drive_not_found.")
+    fix: str = Field(description="What to change so the request succeeds.")
+    field: str | None = Field(None, description="The header, parameter or body field at fault.")
+    errors: list[FieldErrorRead] | None = Field(None, description="Each invalid field (422).")
+
+
+# Why a status may answer, for the OpenAPI document; a route declares its own with problems().
+PROBLEM_DESCRIPTIONS = {
+    400: "Malformed header, parameter or body",
+    401: "No API key, or an unknown or revoked one",
+    403: "The key's role may not call this operation",
+    404: "No such object in the caller's fleet",
+    409: "Conflicts with the object's current state",
+    410: "The upload is gone (terminated, expired or rejected)",
+    412: "Unsupported Tus-Resumable version",
+    413: "Larger than the server accepts",
+    415: "Unsupported file or media type",
+    422: "A parameter or the body fails validation",
+    423: "Another request holds the upload's lock",
+    460: "The body does not match Upload-Checksum",
+    507: "The server is out of storage; retry later",
+}
+
+
+def problem_response_doc(status: int) -> dict[str, Any]:
+    """One OpenAPI response entry: problem+json with the Problem schema."""
+    ref = {"$ref": f"#/components/schemas/{PROBLEM_SCHEMA}"}
+    description = PROBLEM_DESCRIPTIONS.get(status, "Problem")
+    return {"description": description, "content": {PROBLEM_MEDIA_TYPE: {"schema": ref}}}
+
+
+def problems(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """`responses=` for a route decorator: the problems the route itself may answer.
+
+    401/403 (keyed routes), 404 (routes with path parameters) and 422 (routes with
+    parameters) are added to every route by app.access.declare_problem_responses."""
+    return {status: problem_response_doc(status) for status in statuses}
 
 
 class Problem(Exception):  # noqa: N818  (an RFC 9457 "problem", not an error kind)
@@ -107,7 +161,7 @@ def install_problem_handlers(app: FastAPI) -> None:
         fix = (
             "Check the URL and method against /openapi.json."
             if exc.status_code in (404, 405)
-            else ""
+            else "Correct the request as the detail says and send it again."
         )
         problem = Problem(
             exc.status_code, code, str(exc.detail), fix=fix, headers=dict(exc.headers or {})

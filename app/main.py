@@ -15,6 +15,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
 from starlette.routing import BaseRoute
 
+from app.access import install_problem_openapi
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers
@@ -117,6 +118,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     for module in (health, keys, drives, uploads, jobs, areas, models):
         app.include_router(module.router)
+    install_problem_openapi(app, iter_api_routes(app.routes))
     return app
 
 

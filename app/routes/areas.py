@@ -2,12 +2,12 @@
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Path, Query, Request, Response
 from sqlalchemy import select
 
 from app import areas
 from app.deps import AdminAuth, DriverAuth, JobsDep, SessionDep, StorageDep
-from app.errors import Problem
+from app.errors import Problem, problems
 from app.jobkinds import map_build_spec
 from app.models import Area, MapVersion, NodeStatus
 from app.runtime import (
@@ -37,6 +37,9 @@ from ml.roadmap.routing import NoRouteError
 
 router = APIRouter(prefix="/v1/areas", tags=["maps"])
 
+# Versions are SQL INTEGERs: a number past 2^31 - 1 must be a 422, not a database error (500).
+VersionPath = Annotated[int, Path(ge=1, le=2**31 - 1, description="Map version number.")]
+
 
 def _loaded(request: Request, version: MapVersion) -> LoadedMap:
     """The version's analytical map, loaded once per process (versions never change)."""
@@ -44,7 +47,9 @@ def _loaded(request: Request, version: MapVersion) -> LoadedMap:
     return cache.get(version.id, version.files[MAP_DOCUMENT]["storage_key"])
 
 
-@router.post("", status_code=201, response_model=AreaRead, summary="Create an area")
+@router.post(
+    "", status_code=201, response_model=AreaRead, summary="Create an area", responses=problems(409)
+)
 def create_area(body: AreaCreate, principal: AdminAuth, session: SessionDep) -> AreaRead:
     if session.scalar(
         select(Area).where(Area.fleet_id == principal.fleet_id, Area.name == body.name)
@@ -95,7 +100,12 @@ def get_nodes(area_id: str, principal: DriverAuth, session: SessionDep) -> list[
     return _nodes(areas.get_area(session, principal.fleet_id, area_id), NodeStatus.accepted)
 
 
-@router.put("/{area_id}/nodes", response_model=list[NodeRead], summary="Replace the nodes")
+@router.put(
+    "/{area_id}/nodes",
+    response_model=list[NodeRead],
+    summary="Replace the nodes",
+    responses=problems(400),
+)
 def put_nodes(
     area_id: str, body: NodesPut, principal: AdminAuth, session: SessionDep
 ) -> list[NodeRead]:
@@ -144,7 +154,7 @@ def list_maps(area_id: str, principal: DriverAuth, session: SessionDep) -> list[
 
 @router.get("/{area_id}/maps/{version}", response_model=MapVersionRead, summary="A map version")
 def get_map(
-    area_id: str, version: int, principal: DriverAuth, session: SessionDep
+    area_id: str, version: VersionPath, principal: DriverAuth, session: SessionDep
 ) -> MapVersionRead:
     area = areas.get_area(session, principal.fleet_id, area_id)
     return MapVersionRead.model_validate(areas.get_version(session, area, version))
@@ -156,7 +166,7 @@ def get_map(
     summary="Make a version the active map",
 )
 def activate_map(
-    area_id: str, version: int, principal: AdminAuth, session: SessionDep
+    area_id: str, version: VersionPath, principal: AdminAuth, session: SessionDep
 ) -> MapVersionRead:
     area = areas.get_area(session, principal.fleet_id, area_id)
     found = areas.get_version(session, area, version)
@@ -171,7 +181,7 @@ def activate_map(
 )
 def get_map_file(
     area_id: str,
-    version: int,
+    version: VersionPath,
     name: str,
     principal: DriverAuth,
     session: SessionDep,
@@ -212,7 +222,12 @@ def _lat_lon(value: str, field: str) -> tuple[float, float]:
     return lat, lon
 
 
-@router.get("/{area_id}/route", response_model=RouteRead, summary="Route to a node")
+@router.get(
+    "/{area_id}/route",
+    response_model=RouteRead,
+    summary="Route to a node",
+    responses=problems(400, 409),
+)
 def route(
     request: Request,
     area_id: str,
@@ -268,6 +283,7 @@ def route(
     "/{area_id}/collection-plan",
     response_model=CollectionPlanRead,
     summary="Plan drives that cover the missing turns",
+    responses=problems(409),
 )
 def plan_collection(
     request: Request,

@@ -19,7 +19,7 @@ from app.drives import (
     get_drive,
     media_type,
 )
-from app.errors import Problem
+from app.errors import Problem, problems
 from app.models import Drive, DriveState
 from app.schemas import DriveAnnotationRead, DriveCreate, DrivePage, DriveRead
 
@@ -56,7 +56,9 @@ def _label_filter(label: str) -> tuple[str, str]:
     return key, value
 
 
-@router.get("", response_model=DrivePage, summary="List drives, newest first")
+@router.get(
+    "", response_model=DrivePage, summary="List drives, newest first", responses=problems(400)
+)
 def list_drives(
     principal: DeviceAuth,
     session: SessionDep,
@@ -117,6 +119,7 @@ def read_drive(drive_id: str, principal: DeviceAuth, session: SessionDep) -> Dri
     "/{drive_id}/annotation",
     response_model=DriveAnnotationRead,
     summary="A drive's annotation: its files and the map versions that refined its labels",
+    responses=problems(409),
 )
 def read_annotation(
     drive_id: str, principal: DeviceAuth, session: SessionDep
@@ -132,7 +135,10 @@ IMMUTABLE = "max-age=31536000, immutable"
 @router.get(
     "/{drive_id}/annotation/{name:path}",
     summary="One annotation file: labels.npz, report.json, annotation.png, frames/...",
-    responses={200: {"content": {"application/octet-stream": {}, "image/png": {}}}},
+    responses={
+        200: {"content": {"application/octet-stream": {}, "image/png": {}}},
+        **problems(409),
+    },
 )
 def read_annotation_file(
     drive_id: str, name: str, principal: DeviceAuth, session: SessionDep, storage: StorageDep
@@ -158,7 +164,7 @@ def read_annotation_file(
 @router.get(
     "/{drive_id}/labels",
     summary="The drive's frame labels (.npz): refined against the active map when one did",
-    responses={200: {"content": {"application/octet-stream": {}}}},
+    responses={200: {"content": {"application/octet-stream": {}}}, **problems(409)},
 )
 def read_labels(
     drive_id: str,

@@ -7,7 +7,7 @@ from sqlalchemy import and_, or_, select
 
 from app.deps import AdminAuth, JobsDep, SessionDep
 from app.drives import decode_cursor, encode_cursor
-from app.errors import Problem
+from app.errors import Problem, problems
 from app.models import Job, JobStatus
 from app.schemas import JobPage, JobRead
 
@@ -29,7 +29,7 @@ def _job(session: SessionDep, fleet_id: str, job_id: str) -> Job:
     return job
 
 
-@router.get("", response_model=JobPage, summary="List jobs, newest first")
+@router.get("", response_model=JobPage, summary="List jobs, newest first", responses=problems(400))
 def list_jobs(
     principal: AdminAuth,
     session: SessionDep,
@@ -67,7 +67,12 @@ def read_job(job_id: str, principal: AdminAuth, session: SessionDep) -> JobRead:
     return JobRead.model_validate(_job(session, principal.fleet_id, job_id))
 
 
-@router.post("/{job_id}/cancel", response_model=JobRead, summary="Cancel a queued or running job")
+@router.post(
+    "/{job_id}/cancel",
+    response_model=JobRead,
+    summary="Cancel a queued or running job",
+    responses=problems(409),
+)
 def cancel_job(job_id: str, principal: AdminAuth, session: SessionDep, jobs: JobsDep) -> JobRead:
     job = _job(session, principal.fleet_id, job_id)
     if job.status not in (JobStatus.queued.value, JobStatus.running.value):
@@ -83,7 +88,12 @@ def cancel_job(job_id: str, principal: AdminAuth, session: SessionDep, jobs: Job
     return JobRead.model_validate(job)
 
 
-@router.post("/{job_id}/retry", response_model=JobRead, summary="Run a failed job again")
+@router.post(
+    "/{job_id}/retry",
+    response_model=JobRead,
+    summary="Run a failed job again",
+    responses=problems(409),
+)
 def retry_job(job_id: str, principal: AdminAuth, session: SessionDep, jobs: JobsDep) -> JobRead:
     job = _job(session, principal.fleet_id, job_id)
     if job.status not in RETRYABLE:

@@ -5,7 +5,7 @@ from sqlalchemy import select
 
 from app.auth import create_key
 from app.deps import AdminAuth, AnyAuth, SessionDep
-from app.errors import Problem
+from app.errors import Problem, problems
 from app.models import ApiKey, Fleet, utcnow
 from app.schemas import KeyCreate, KeyCreated, KeyRead, Me
 
@@ -37,7 +37,9 @@ def list_api_keys(principal: AdminAuth, session: SessionDep) -> list[KeyRead]:
     return [KeyRead.model_validate(k) for k in keys]
 
 
-@router.delete("/keys/{key_id}", status_code=204, summary="Revoke an API key")
+@router.delete(
+    "/keys/{key_id}", status_code=204, summary="Revoke an API key", responses=problems(409)
+)
 def revoke_api_key(key_id: str, principal: AdminAuth, session: SessionDep) -> Response:
     key = session.scalar(
         select(ApiKey).where(ApiKey.id == key_id, ApiKey.fleet_id == principal.fleet_id)

@@ -17,7 +17,7 @@ from app.config import Settings
 from app.db import session_scope
 from app.deps import DeviceAuth, SessionDep, SessionFactoryDep, SettingsDep, StorageDep
 from app.drives import get_drive, upload_read
-from app.errors import Problem
+from app.errors import Problem, problems
 from app.ingest import finalize_upload
 from app.jobs import JobQueue
 from app.models import FileKind, Upload, UploadState, utcnow
@@ -178,7 +178,18 @@ def _create_row(
     return upload
 
 
-@router.post("", status_code=201, summary="Create an upload (tus creation, creation-with-upload)")
+# What the routes that take bytes may answer besides the shared problems: bad tus headers (400,
+# 412), a size or body past the limits (413), a locked upload (423), a wrong checksum (460), a
+# full disk (507), and, on the last byte, a file the ingest refuses (415, 422).
+_WRITE_PROBLEMS = (400, 412, 413, 415, 423, 460, 507)
+
+
+@router.post(
+    "",
+    status_code=201,
+    summary="Create an upload (tus creation, creation-with-upload)",
+    responses=problems(*_WRITE_PROBLEMS, 404),
+)
 async def create_upload(
     write: TusWriteDep,
     upload_length: Annotated[str | None, Header(alias="Upload-Length")] = None,
@@ -257,7 +268,7 @@ def _check_not_expired(upload: Upload) -> None:
         raise _gone(upload, UploadState.expired.value)
 
 
-@router.head("/{upload_id}", summary="Offset of an upload (tus core)")
+@router.head("/{upload_id}", summary="Offset of an upload (tus core)", responses=problems(410, 412))
 def head_upload(
     upload_id: str,
     principal: DeviceAuth,
@@ -281,7 +292,12 @@ def get_upload(upload_id: str, principal: DeviceAuth, session: SessionDep) -> Up
     return upload_read(_load(session, principal.fleet_id, upload_id))
 
 
-@router.patch("/{upload_id}", status_code=204, summary="Append bytes at Upload-Offset (tus core)")
+@router.patch(
+    "/{upload_id}",
+    status_code=204,
+    summary="Append bytes at Upload-Offset (tus core)",
+    responses=problems(*_WRITE_PROBLEMS, 409, 410),
+)
 async def patch_upload(
     upload_id: str,
     write: TusWriteDep,
@@ -498,7 +514,12 @@ def _discard_partial(settings: Settings, upload_id: str) -> None:
         path.unlink(missing_ok=True)
 
 
-@router.delete("/{upload_id}", status_code=204, summary="Terminate an upload (tus termination)")
+@router.delete(
+    "/{upload_id}",
+    status_code=204,
+    summary="Terminate an upload (tus termination)",
+    responses=problems(409, 410, 412, 423),
+)
 def terminate_upload(
     upload_id: str,
     principal: DeviceAuth,
