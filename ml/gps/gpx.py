@@ -40,11 +40,13 @@ _GPX_ACCURACY_TAGS = frozenset({"accuracy", "hacc", "horizontal_accuracy"})
 
 def _parse_gpx(data: bytes) -> Rows:
     text = _decode_xml(data)
-    # GPX never needs entities; refusing them rules out entity-expansion attacks.
-    if "<!ENTITY" in text:
+    # GPX never needs a document type: refusing any DOCTYPE rules out entity expansion
+    # (billion laughs), external entities (XXE) and external DTDs in one check, whatever a
+    # future XML parser under gpxpy would do with them (issue 19).
+    if "<!DOCTYPE" in text or "<!ENTITY" in text:
         raise GpsError(
             "malformed",
-            "the GPX declares XML entities",
+            "the GPX declares a document type or XML entities (<!DOCTYPE>), which GPX never needs",
             "Export a plain GPX file.",
         )
     try:
