@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast lint format typecheck openapi migrate serve bench clean
+.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench clean
 
 venv: $(STAMP)
 
@@ -26,6 +26,10 @@ test: venv
 
 test-fast: venv
 	$(BIN)/pytest -m 'not slow' $(PYTEST_ARGS)
+
+# The deeper profile of tests/app/test_fuzz.py (CI runs it with a few examples per operation).
+fuzz: venv
+	NAVLOC_FUZZ_EXAMPLES=$${NAVLOC_FUZZ_EXAMPLES:-150} $(BIN)/pytest -q tests/app/test_fuzz.py $(PYTEST_ARGS)
 
 lint: venv
 	$(BIN)/ruff check .

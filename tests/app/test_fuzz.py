@@ -25,16 +25,19 @@ from schemathesis.core.transport import Response
 from schemathesis.generation.case import Case
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
+    missing_required_header,
     negative_data_rejection,
     response_headers_conformance,
     response_schema_conformance,
     status_code_conformance,
+    unsupported_method,
 )
 
 from app.config import Settings
 from app.main import create_app
 from app.models import Role
 from app.server import serve_in_thread
+from app.tus import TUS_VERSION
 from tests import tus_helpers as tus
 from tests.conftest import drive_body, make_settings, new_fleet
 
@@ -115,6 +118,8 @@ CHECKS = [
     response_schema_conformance,
     response_headers_conformance,
     negative_data_rejection,
+    missing_required_header,
+    unsupported_method,
     problem_shape,
 ]
 
@@ -133,5 +138,10 @@ def test_fuzzed_api(case: Case, data: st.DataObject, caller: str, world: World) 
         known = world.ids.get(name)
         if known and data.draw(st.booleans(), label=f"real {name}"):
             case.path_parameters[name] = data.draw(st.sampled_from(known))
+    # The tus routes refuse anything but this version first (412); half the time send it, so
+    # the fuzzed lengths, offsets, metadata and checksums get past that check.
+    speaks_tus = case.headers is not None and "Tus-Resumable" in case.headers
+    if speaks_tus and data.draw(st.booleans(), label="real Tus-Resumable"):
+        case.headers["Tus-Resumable"] = TUS_VERSION
     headers = {} if caller == "none" else {"Authorization": f"Bearer {world.keys[caller]}"}
     case.call_and_validate(base_url=world.base_url, headers=headers, checks=CHECKS)
