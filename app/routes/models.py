@@ -11,7 +11,7 @@ from sqlalchemy import select
 
 from app import areas, registry
 from app.deps import AdminAuth, DriverAuth, JobsDep, SessionDep, StorageDep
-from app.errors import Problem
+from app.errors import Problem, problems
 from app.jobkinds import train_spec
 from app.models import Drive, DriveState, ModelVersion
 from app.schemas import (
@@ -67,6 +67,7 @@ def _training_drives(
     status_code=202,
     response_model=TrainQueued,
     summary="Retrain nets of an area",
+    responses=problems(409),
 )
 def train(
     area_id: str, body: TrainRequest, principal: AdminAuth, session: SessionDep, jobs: JobsDep
@@ -138,7 +139,10 @@ def get_model(model_id: str, principal: DriverAuth, session: SessionDep) -> Mode
 
 
 @router.post(
-    "/v1/models/{model_id}/promote", response_model=ModelVersionRead, summary="Promote a model"
+    "/v1/models/{model_id}/promote",
+    response_model=ModelVersionRead,
+    summary="Promote a model",
+    responses=problems(409),
 )
 def promote(
     model_id: str, principal: AdminAuth, session: SessionDep, body: PromoteIn | None = None
@@ -156,6 +160,7 @@ def promote(
     "/v1/models/{model_id}/rollback",
     response_model=ModelVersionRead,
     summary="Roll back to the previous model",
+    responses=problems(409),
 )
 def rollback(model_id: str, principal: AdminAuth, session: SessionDep) -> ModelVersionRead:
     """Retires the active model `model_id` and makes the one it replaced active again;
