@@ -8,7 +8,7 @@ as ml.roadmap.plots, and the same atomic write.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -22,9 +22,22 @@ from ml.roadmap.score import ScoreResult
 FloatArray = npt.NDArray[np.float64]
 
 
+# Junction classes of ml.roadmap.diagnose drawn over the map: (marker, colour).
+MARK_STYLE = {
+    "broken": ("X", "magenta"),
+    "branch_missing": ("s", "tab:cyan"),
+    "unmapped": ("o", "black"),
+}
+
+
 def score_figure(
-    result: ScoreResult, traces_xy_m: Sequence[FloatArray] = (), title: str = ""
+    result: ScoreResult,
+    traces_xy_m: Sequence[FloatArray] = (),
+    title: str = "",
+    marks: Mapping[str, FloatArray] | None = None,
 ) -> Figure:
+    """The figure of the module docstring; marks: (K, 2) points per label (junction classes
+    of ml.roadmap.diagnose, in MARK_STYLE or drawn as plus signs)."""
     fig = Figure(figsize=(12, 12))
     ax = fig.add_subplot()
     for trace in traces_xy_m[:300]:  # enough to see where they run; all would be a grey blot
@@ -39,6 +52,10 @@ def score_figure(
     extra = result.map_samples.xy_m[result.map_match < 0]
     ax.scatter(missed[:, 0], missed[:, 1], s=5, color="tab:blue", label="truth unmatched")
     ax.scatter(extra[:, 0], extra[:, 1], s=5, color="tab:orange", label="map unmatched")
+    for label, xy in (marks or {}).items():
+        if len(xy):
+            marker, colour = MARK_STYLE.get(label, ("+", "green"))
+            ax.scatter(xy[:, 0], xy[:, 1], s=60, marker=marker, color=colour, label=label)
     s = result.score
     ax.set_title(
         f"{title}  GEO P/R/F1 {s.geo.precision:.3f}/{s.geo.recall:.3f}/{s.geo.f1:.3f}  "
@@ -57,6 +74,7 @@ def plot_score(
     out_path: Path,
     traces_xy_m: Sequence[FloatArray] = (),
     title: str = "",
+    marks: Mapping[str, FloatArray] | None = None,
 ) -> Path:
     """Write the score figure as a PNG; returns its path."""
-    return _save(score_figure(result, traces_xy_m, title), out_path)
+    return _save(score_figure(result, traces_xy_m, title, marks), out_path)
