@@ -1,9 +1,11 @@
-"""Drive rows and their blobs: lookup scoped to a fleet, read models, deletion."""
+"""Drive rows and their blobs: lookup scoped to a fleet, annotations and their best labels,
+read models, deletion."""
 
 import base64
 import binascii
 import json
 import mimetypes
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 
@@ -12,7 +14,17 @@ from sqlalchemy.orm import Session, selectinload
 
 from app.db import on_commit
 from app.errors import Problem
-from app.models import Blob, Drive, DriveFile, Job, JobArtifact, MapVersion, Upload, UploadState
+from app.models import (
+    Blob,
+    Drive,
+    DriveAnnotation,
+    DriveFile,
+    Job,
+    JobArtifact,
+    MapVersion,
+    Upload,
+    UploadState,
+)
 from app.runtime import refined_labels_name
 from app.schemas import (
     AnnotationFileRead,
@@ -25,6 +37,7 @@ from app.schemas import (
 )
 from app.storage import Storage
 from app.tus import partial_paths
+from ml.data.labels import LabelsRef, RefinedLabelsRef, best_labels, usable_refined
 
 
 def get_drive(session: Session, fleet_id: str, drive_id: str, *, field: str = "drive_id") -> Drive:
@@ -45,40 +58,97 @@ def get_drive(session: Session, fleet_id: str, drive_id: str, *, field: str = "d
     return drive
 
 
-LABELS_FILE = "labels.npz"  # ml.drive_annotation.LABELS; app/ reads ml's outputs by name only
+def latest_annotations(session: Session, drive_ids: Sequence[str]) -> dict[str, DriveAnnotation]:
+    """Each drive's newest annotation row (drives never annotated are left out)."""
+    if not drive_ids:
+        return {}
+    rows = session.scalars(
+        select(DriveAnnotation)
+        .where(DriveAnnotation.drive_id.in_(list(drive_ids)))
+        .order_by(DriveAnnotation.drive_id, DriveAnnotation.version)
+    )
+    return {row.drive_id: row for row in rows}  # the later version of a drive wins
+
+
+def latest_annotation(session: Session, drive_id: str) -> DriveAnnotation | None:
+    return session.scalars(
+        select(DriveAnnotation)
+        .where(DriveAnnotation.drive_id == drive_id)
+        .order_by(DriveAnnotation.version.desc())
+        .limit(1)
+    ).first()
 
 
 @dataclass(frozen=True)
 class Annotation:
-    """A drive's latest successful annotation: its job's artifacts, and the active map
-    versions that refined its current labels (most frames refined first)."""
+    """A drive's latest successful annotation: its row, its job's artifacts, its GPS-only
+    labels and the labels that active map versions refined from some labels of the drive."""
 
-    drive_id: str
-    job_id: str
+    row: DriveAnnotation
     artifacts: dict[str, JobArtifact]
-    refined: list[MapVersion]
+    gps: LabelsRef
+    refined: list[RefinedLabelsRef]
 
     @property
-    def best_labels(self) -> tuple[str, str, MapVersion | None]:
-        """(storage key, sha256, the version it comes from or None for the GPS-only labels)."""
-        if self.refined:
-            entry = self.refined[0].files[refined_labels_name(self.drive_id)]
-            return entry["storage_key"], entry["sha256"], self.refined[0]
-        labels = self.artifacts[LABELS_FILE]
-        return labels.storage_key, labels.sha256, None
+    def usable_refined(self) -> list[RefinedLabelsRef]:
+        """The refined labels that may stand for the drive's, best first."""
+        return usable_refined(self.gps, self.refined)
+
+    @property
+    def best_labels(self) -> LabelsRef | RefinedLabelsRef:
+        """The one rule (ml.data.labels): refined by an active map where current, else GPS."""
+        return best_labels(self.gps, self.refined)
+
+
+def labels_source(ref: LabelsRef | RefinedLabelsRef) -> str:
+    """How a served labels file was made, as the Navloc-Labels-Source header says it."""
+    if isinstance(ref, RefinedLabelsRef):
+        return f"map; area={ref.area_id}; version={ref.map_version}"
+    return "gps"
+
+
+def _refined_refs(session: Session, drive: Drive) -> list[RefinedLabelsRef]:
+    """Labels of the drive refined by its fleet's active map versions (current or not)."""
+    name = refined_labels_name(drive.id)
+    versions = session.scalars(
+        select(MapVersion).where(MapVersion.fleet_id == drive.fleet_id, MapVersion.active.is_(True))
+    ).all()
+    return [
+        RefinedLabelsRef(
+            key=entry["storage_key"],
+            sha256=entry["sha256"],
+            area_id=v.area_id,
+            map_version=v.version,
+            active=v.active,
+            source_sha256=str(entry.get("source_sha256") or ""),
+            frames_refined=int(entry.get("frames_refined", 0)),
+        )
+        for v in versions
+        if (entry := v.files.get(name)) is not None
+    ]
+
+
+def find_annotation(session: Session, drive: Drive) -> Annotation | None:
+    """The drive's annotation, or None while it has none (never annotated, or the latest
+    annotation failed: its labels may no longer match the drive's files)."""
+    row = latest_annotation(session, drive.id)
+    if row is None or "error" in (drive.annotation or {}):
+        return None
+    artifacts = {}
+    if row.job_id:
+        artifacts = {
+            a.name: a
+            for a in session.scalars(select(JobArtifact).where(JobArtifact.job_id == row.job_id))
+        }
+    gps = LabelsRef(row.labels_key, row.labels_sha256)
+    return Annotation(row, artifacts, gps, _refined_refs(session, drive))
 
 
 def get_annotation(session: Session, drive: Drive) -> Annotation:
     """The drive's annotation, or 409 while it has none (not yet annotated, or it failed)."""
-    summary = drive.annotation or {}
-    job_id = str(summary.get("job_id") or "")
-    artifacts = {}
-    if job_id and "error" not in summary:
-        artifacts = {
-            a.name: a
-            for a in session.scalars(select(JobArtifact).where(JobArtifact.job_id == job_id))
-        }
-    if LABELS_FILE not in artifacts:
+    found = find_annotation(session, drive)
+    if found is None:
+        summary = drive.annotation or {}
         raise Problem(
             409,
             "drive_not_annotated",
@@ -89,16 +159,7 @@ def get_annotation(session: Session, drive: Drive) -> Annotation:
             "failed annotate.drive job (POST /v1/jobs/{job_id}/retry).",
             field="drive_id",
         )
-    name = refined_labels_name(drive.id)
-    current = artifacts[LABELS_FILE].sha256
-    versions = session.scalars(
-        select(MapVersion).where(MapVersion.fleet_id == drive.fleet_id, MapVersion.active.is_(True))
-    ).all()
-    refined = sorted(
-        (v for v in versions if (v.files.get(name) or {}).get("source_sha256") == current),
-        key=lambda v: (-int(v.files[name].get("frames_refined", 0)), v.area_id),
-    )
-    return Annotation(drive.id, job_id, artifacts, refined)
+    return found
 
 
 def media_type(name: str) -> str:
@@ -107,9 +168,10 @@ def media_type(name: str) -> str:
 
 def annotation_read(drive: Drive, found: Annotation) -> DriveAnnotationRead:
     name = refined_labels_name(drive.id)
+    usable = found.usable_refined
     return DriveAnnotationRead(
         drive_id=drive.id,
-        job_id=found.job_id,
+        job_id=found.row.job_id or "",
         summary=drive.annotation or {},
         files=[
             AnnotationFileRead(
@@ -119,14 +181,14 @@ def annotation_read(drive: Drive, found: Annotation) -> DriveAnnotationRead:
         ],
         refined_labels=[
             RefinedLabelsRead(
-                area_id=v.area_id,
-                version=v.version,
-                frames_refined=int(v.files[name].get("frames_refined", 0)),
-                url=f"/v1/areas/{v.area_id}/maps/{v.version}/{name}",
+                area_id=r.area_id,
+                version=r.map_version,
+                frames_refined=r.frames_refined,
+                url=f"/v1/areas/{r.area_id}/maps/{r.map_version}/{name}",
             )
-            for v in found.refined
+            for r in usable
         ],
-        labels_source="map" if found.refined else "gps",
+        labels_source="map" if usable else "gps",
     )
 
 

@@ -1,6 +1,5 @@
 """/v1/drives: a phone creates a drive, then uploads its files; admins list and delete."""
 
-import dataclasses
 from datetime import UTC, datetime
 from typing import Annotated, Literal
 
@@ -17,6 +16,7 @@ from app.drives import (
     encode_cursor,
     get_annotation,
     get_drive,
+    labels_source,
     media_type,
 )
 from app.errors import Problem, problems
@@ -181,15 +181,12 @@ def read_labels(
 ) -> Response:
     drive = get_drive(session, principal.fleet_id, drive_id)
     found = get_annotation(session, drive)
-    if source == "gps":
-        found = dataclasses.replace(found, refined=[])
-    key, sha256, version = found.best_labels
-    served = "gps" if version is None else f"map; area={version.area_id}; version={version.version}"
+    labels = found.gps if source == "gps" else found.best_labels
     return Response(
-        storage.get_bytes(key),
+        storage.get_bytes(labels.key),
         media_type="application/octet-stream",
         # Not immutable: the next active map version refines them anew.
-        headers={"ETag": f'"{sha256}"', "Navloc-Labels-Source": served},
+        headers={"ETag": f'"{labels.sha256}"', "Navloc-Labels-Source": labels_source(labels)},
     )
 
 

@@ -2,20 +2,25 @@
 
 import json
 import math
+import posixpath
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from app import areas
 from app.db import session_scope
+from app.drives import latest_annotation
 from app.jobkinds import ANNOTATE_DRIVE, map_build_spec
 from app.jobs import JobCancelled, JobContext, JobFailed, JobLeaseLost, job_handler
-from app.models import Area, Blob, Drive, DriveState, FileKind
+from app.models import Area, Blob, Drive, DriveAnnotation, DriveState, FileKind
+from app.storage import sha256_file
 from app.tasks.common import materialize
-from ml.drive_annotation import REPORT, DriveAnnotationConfig, annotate_drive
+from ml.data.frames import META
+from ml.drive_annotation import FRAMES, LABELS, REPORT, DriveAnnotationConfig, annotate_drive
 from ml.frames import FramesError
 from ml.track import Track, read_track_csv
 
@@ -57,13 +62,61 @@ def _start_annotation(ctx: JobContext, drive_id: str) -> _DriveInputs:
         )
 
 
-def _finish_annotation(ctx: JobContext, drive_id: str, summary: dict[str, Any]) -> None:
+@dataclass(frozen=True)
+class StoredAnnotation:
+    """Where an annotation's files went: storage keys by their name under out_dir."""
+
+    keys: dict[str, str]
+    labels_sha256: str
+    report: dict[str, Any]
+
+
+def _finish_annotation(
+    ctx: JobContext, drive_id: str, summary: dict[str, Any], stored: StoredAnnotation | None = None
+) -> None:
     with session_scope(ctx.factory) as session:
         drive = session.get(Drive, drive_id)
         if drive is not None:
             failed = "error" in summary
             drive.state = (DriveState.failed if failed else DriveState.annotated).value
             drive.annotation = {"job_id": ctx.job_id, "attempt": ctx.attempt, **summary}
+            if stored is not None:
+                add_annotation_row(session, ctx.job_id, drive_id, stored)
+
+
+def add_annotation_row(
+    session: Session, job_id: str, drive_id: str, stored: StoredAnnotation
+) -> None:
+    """The annotation's version n+1, unless version n is this very one (a retried job
+    stores the same files under the same keys again)."""
+    latest = latest_annotation(session, drive_id)
+    input_key = str(stored.report["input_key"])
+    if (
+        latest is not None
+        and latest.job_id == job_id
+        and latest.input_key == input_key
+        and latest.labels_sha256 == stored.labels_sha256
+    ):
+        return
+    frames = stored.report["config"]["frames"]
+    session.add(
+        DriveAnnotation(
+            drive_id=drive_id,
+            version=latest.version + 1 if latest is not None else 1,
+            job_id=job_id,
+            # The frames folder's files lie under one prefix: its meta.json's folder.
+            frames_key=posixpath.dirname(stored.keys[f"{FRAMES}/{META}"]),
+            labels_key=stored.keys[LABELS],
+            labels_sha256=stored.labels_sha256,
+            report_key=stored.keys[REPORT],
+            frame_count=int(stored.report["frames"]["frames_sampled"]),
+            sample_fps=float(frames["sample_fps"]),
+            sizes={"rgb_px": frames["rgb_sizes_px"], "gray_px": frames["gray_size_px"]},
+            input_key=input_key,
+            config=stored.report["config"],
+        )
+    )
+    session.flush()
 
 
 def _track_bounds(track: Track) -> dict[str, float]:
@@ -112,9 +165,9 @@ def annotate_drive_job(ctx: JobContext) -> dict[str, Any]:
             out = annotate_drive(config, video, track, inputs.start_s, work / "out", progress)
             ctx.progress(0.9, "storing artifacts")
             names = [p.relative_to(out).as_posix() for p in sorted(out.rglob("*")) if p.is_file()]
-            for name in names:
-                ctx.write_artifact_file(name, out / name)
+            keys = {name: ctx.write_artifact_file(name, out / name) for name in names}
             report = json.loads((out / REPORT).read_text())
+            stored = StoredAnnotation(keys, sha256_file(out / LABELS), report)
     except (JobCancelled, JobLeaseLost):
         raise
     except FramesError as exc:
@@ -124,7 +177,7 @@ def annotate_drive_job(ctx: JobContext) -> dict[str, Any]:
         _finish_annotation(ctx, drive_id, {"error": f"{type(exc).__name__}: {exc}"})
         raise
     summary = _summary(report, names, track)
-    _finish_annotation(ctx, drive_id, summary)
+    _finish_annotation(ctx, drive_id, summary, stored)
     _chain_map_builds(ctx, summary["bounds"])
     return {k: v for k, v in summary.items() if k != "artifacts"}
 

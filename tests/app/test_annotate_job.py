@@ -1,12 +1,24 @@
 """annotate.drive end to end: upload -> outbox job -> a real worker -> annotated drive."""
 
+import hashlib
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
+from app.config import Settings
+from app.db import make_engine, make_sessionmaker, session_scope
+from app.drives import find_annotation, latest_annotations
+from app.models import Drive, DriveAnnotation, Fleet, new_id
 from app.storage import make_storage
+from app.tasks.annotate import StoredAnnotation, add_annotation_row
+from ml.data.frames import FrameStore
+from ml.data.labels import LabelsRef
 from ml.gps import track_from_mp4
 from tests import tus_helpers as tus
 from tests.conftest import FleetKeys, drive_body
@@ -22,9 +34,9 @@ GOPRO_CAMERA = {
 
 
 @pytest.fixture
-def stack(tmp_path: Path, database_factory) -> Iterator[tuple[httpx.Client, FleetKeys, Path]]:  # type: ignore[no-untyped-def]
+def stack(tmp_path: Path, database_factory) -> Iterator[tuple[httpx.Client, FleetKeys, Settings]]:  # type: ignore[no-untyped-def]
     with api_and_worker(tmp_path, database_factory(), "annotate") as (http, keys, settings):
-        yield http, keys, settings.data_dir
+        yield http, keys, settings
 
 
 def _wait_annotated(http: httpx.Client, keys: FleetKeys, drive_id: str) -> dict[str, object]:
@@ -36,9 +48,10 @@ def _wait_annotated(http: httpx.Client, keys: FleetKeys, drive_id: str) -> dict[
 
 
 def test_gopro_drive_is_annotated_by_a_worker(
-    stack: tuple[httpx.Client, FleetKeys, Path], shared_data: Path
+    stack: tuple[httpx.Client, FleetKeys, Settings], shared_data: Path
 ) -> None:
-    http, keys, data_dir = stack
+    http, keys, settings = stack
+    data_dir = settings.data_dir
     drive = http.post(
         "/v1/drives",
         json=drive_body(camera=GOPRO_CAMERA, started_at="2019-05-06T18:15:07Z"),
@@ -91,3 +104,74 @@ def test_gopro_drive_is_annotated_by_a_worker(
     assert job["result"]["frames"] == summary["frames"]
     storage = make_storage((data_dir / "blobs").resolve().as_uri())
     assert storage.get_bytes(f"jobs/{job['id']}/annotation.png")[:4] == b"\x89PNG"
+    _assert_annotation_row(http, keys, settings, drive["id"], job["id"], summary)
+
+
+def _assert_annotation_row(
+    http: httpx.Client,
+    keys: FleetKeys,
+    settings: Settings,
+    drive_id: str,
+    job_id: str,
+    summary: dict[str, Any],
+) -> None:
+    """The job's annotation is the drive's version 1 in drive_annotations, and the row names
+    the stored frames and labels the API serves."""
+    engine = make_engine(settings.resolved_database_url)
+    try:
+        with session_scope(make_sessionmaker(engine)) as session:
+            [row] = session.scalars(
+                select(DriveAnnotation).where(DriveAnnotation.drive_id == drive_id)
+            ).all()
+            session.expunge(row)
+    finally:
+        engine.dispose()
+    assert (row.version, row.job_id, row.frame_count) == (1, job_id, summary["frames"])
+    assert row.sample_fps == 10.0
+    assert row.sizes == {"rgb_px": [[320, 180]], "gray_px": [160, 90]}
+    report = http.get(f"/v1/drives/{drive_id}/annotation/report.json", headers=keys.headers())
+    assert row.input_key == report.json()["input_key"]
+    assert row.config == report.json()["config"]
+    labels = http.get(f"/v1/drives/{drive_id}/labels", headers=keys.headers())
+    assert labels.headers["navloc-labels-source"] == "gps"
+    assert hashlib.sha256(labels.content).hexdigest() == row.labels_sha256
+    storage = make_storage((settings.data_dir / "blobs").resolve().as_uri())
+    assert storage.get_bytes(row.labels_key) == labels.content
+    # The frames key is the folder a training reader opens (local storage: a path).
+    frames = FrameStore((settings.data_dir / "blobs" / row.frames_key).resolve())
+    assert len(frames) == row.frame_count
+    rgb, _, _ = frames[0]
+    assert rgb.shape == (180, 320, 3)
+
+
+def _stored(input_key: str, labels_sha256: str) -> StoredAnnotation:
+    config = {"frames": {"sample_fps": 10.0, "rgb_sizes_px": [[64, 36]], "gray_size_px": [32, 18]}}
+    keys = {name: f"jobs/j/{name}" for name in ("frames/meta.json", "labels.npz", "report.json")}
+    report = {"input_key": input_key, "config": config, "frames": {"frames_sampled": 5}}
+    return StoredAnnotation(keys, labels_sha256, report)
+
+
+def test_annotation_rows_grow_per_annotation_and_a_retry_adds_none(db: Session) -> None:
+    fleet = Fleet(name=f"rows-{new_id()[:8]}")
+    db.add(fleet)
+    db.flush()
+    drive = Drive(
+        fleet_id=fleet.id, device_id="p", started_at=datetime.now(UTC), camera={}, labels={}
+    )
+    db.add(drive)
+    db.flush()
+    assert find_annotation(db, drive) is None
+    add_annotation_row(db, "job-1", drive.id, _stored("k1", "s1"))
+    add_annotation_row(db, "job-1", drive.id, _stored("k1", "s1"))  # the same job, retried
+    [first] = db.scalars(select(DriveAnnotation).where(DriveAnnotation.drive_id == drive.id))
+    assert (first.version, first.frames_key, first.frame_count) == (1, "jobs/j/frames", 5)
+    assert first.sizes == {"rgb_px": [[64, 36]], "gray_px": [32, 18]}
+    add_annotation_row(db, "job-2", drive.id, _stored("k2", "s2"))  # a re-annotation
+    latest = latest_annotations(db, [drive.id])[drive.id]
+    assert (latest.version, latest.input_key, latest.labels_sha256) == (2, "k2", "s2")
+    drive.annotation = {"job_id": "job-2"}
+    found = find_annotation(db, drive)
+    assert found is not None and found.best_labels == LabelsRef("jobs/j/labels.npz", "s2")
+    # A failed re-annotation: no annotation is served until one succeeds again.
+    drive.annotation = {"job_id": "job-3", "error": "no_video_stream: ..."}
+    assert find_annotation(db, drive) is None

@@ -24,7 +24,8 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker, session_scope
-from app.models import Drive, DriveState, Job, JobArtifact, JobStatus, MapVersion
+from app.drives import latest_annotation
+from app.models import Drive, DriveAnnotation, DriveState, Job, JobArtifact, JobStatus, MapVersion
 from app.storage import storage_from_settings
 from ml.annotate import annotate_track
 from ml.drive_annotation import LABELS, REPORT
@@ -105,13 +106,32 @@ def _store_labels(session: Session, settings: Settings, drive: Drive, track: Tra
     arrays: dict[str, Any] = labels
     np.savez_compressed(buf, **arrays)
     storage = storage_from_settings(settings)
+    shas = {}
     for name, data in ((LABELS, buf.getvalue()), (REPORT, json.dumps(report).encode())):
         key = f"jobs/{job.id}/{name}"
         storage.put_bytes(key, data)
-        sha = hashlib.sha256(data).hexdigest()
+        shas[name] = sha = hashlib.sha256(data).hexdigest()
         session.add(
             JobArtifact(job_id=job.id, name=name, storage_key=key, sha256=sha, size_bytes=len(data))
         )
+    # The row annotate.drive writes: what the map build and the labels routes read. No frames
+    # here (the map build does not read them); the keys name where they would be.
+    latest = latest_annotation(session, drive.id)
+    session.add(
+        DriveAnnotation(
+            drive_id=drive.id,
+            version=latest.version + 1 if latest else 1,
+            job_id=job.id,
+            frames_key=f"jobs/{job.id}/frames",
+            labels_key=f"jobs/{job.id}/{LABELS}",
+            labels_sha256=shas[LABELS],
+            report_key=f"jobs/{job.id}/{REPORT}",
+            frame_count=len(labels["t_s"]),
+            sample_fps=LABEL_HZ,
+            sizes={"rgb_px": [[320, 180]], "gray_px": [160, 90]},
+            input_key=shas[LABELS],
+        )
+    )
     return job.id
 
 
