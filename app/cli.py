@@ -232,6 +232,16 @@ def _register_simulate() -> None:
 _register_simulate()
 
 
+def _register_models() -> None:
+    from app.models_cli import models_app, train
+
+    app.add_typer(models_app, name="models")
+    app.command("train")(train)
+
+
+_register_models()
+
+
 def _register_map() -> None:
     from app.map_cli import map_app
 
