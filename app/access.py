@@ -102,6 +102,12 @@ ACCESS: dict[tuple[str, str], Access] = {
     ("GET", "/v1/areas/{area_id}/maps/{version}/{name}"): Access(DRIVER, 200, True),
     ("GET", "/v1/areas/{area_id}/route"): Access(DRIVER, 200, True),
     ("POST", "/v1/areas/{area_id}/collection-plan"): Access(ADMIN, 200, True),
+    ("POST", "/v1/areas/{area_id}/train"): Access(ADMIN, 202, True),
+    ("GET", "/v1/models"): Access(DRIVER, 200),
+    ("GET", "/v1/models/{model_id}"): Access(DRIVER, 200, True),
+    ("POST", "/v1/models/{model_id}/promote"): Access(ADMIN, 200, True),
+    ("POST", "/v1/models/{model_id}/rollback"): Access(ADMIN, 200, True),
+    ("GET", "/v1/models/{model_id}/onnx"): Access(DRIVER, 200, True),
 }
 
 

@@ -7,12 +7,15 @@ next to the routes: a route missing from the table fails, and so does a row the 
 lacks. Another fleet's objects answer 404, never 403.
 
 The owning fleet's objects are made through the API on a real port: keys (one revoked), drives
-with GPS uploaded by tus, an area whose map a real worker builds, jobs. As in test_areas.py,
-the one shortcut is annotation (it needs video): each drive's GPS labels are stored as a
-finished annotation job's artifacts. Operations that change or remove what they name (delete,
-cancel, retry, PATCH, ...) get a fresh object of the owning fleet for every call.
+with GPS uploaded by tus, an area whose map a real worker builds, jobs, models queued for
+training. Two shortcuts, both what a finished job leaves: as in test_areas.py, annotation (it
+needs video) stores each drive's GPS labels as an annotation job's artifacts; as in
+test_models.py, trained model versions are rows written into the database. Operations that
+change or remove what they name (delete, cancel, retry, PATCH, promote, ...) get a fresh
+object of the owning fleet for every call.
 """
 
+import itertools
 import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -26,12 +29,13 @@ from app.access import ACCESS, Access, Caller, expected_status
 from app.config import Settings
 from app.db import migrate
 from app.main import create_app
-from app.models import Role
+from app.models import ModelState, Role
 from app.server import serve_in_thread
 from app.tus import OFFSET_CONTENT_TYPE, TUS_VERSION
 from ml.drive_annotation import REPORT
 from ml.geo import LocalFrame
 from tests import tus_helpers as tus
+from tests.app import test_models
 from tests.app.test_areas import BOUNDS, CORNERS, LANE_M, ORIGIN, _build, _near, upload_drives
 from tests.conftest import FleetKeys, drive_body, new_fleet
 from tests.jobs_helpers import fast_settings, make_worker
@@ -66,6 +70,7 @@ class World:
     """The owning fleet ("own"), another fleet, a revoked key and the owning fleet's objects."""
 
     http: httpx.Client
+    settings: Settings
     own: FleetKeys
     other: FleetKeys
     revoked_key: str
@@ -75,6 +80,10 @@ class World:
     job_id: str
     node_id: str
     route_from: str
+    map_version_id: str
+    model_id: str = ""
+    # Model versions written here are numbered apart from those training gives (1, 2, ...).
+    _versions: Iterator[int] = field(default_factory=lambda: itertools.count(1000))
 
     def as_admin(self) -> dict[str, str]:
         return self.own.headers("admin")
@@ -111,6 +120,30 @@ class World:
         resp = self.http.post(f"/v1/jobs/{job_id}/cancel", headers=self.as_admin())
         assert resp.status_code == 200, resp.text
         return job_id
+
+    def new_model(self) -> str:
+        """A trained candidate (with its ONNX export) of the owning fleet's area."""
+        return test_models.make_model(
+            self.settings,
+            self.own,
+            test_models.World(self.area_id, [self.map_version_id]),
+            version=next(self._versions),
+            state=ModelState.candidate,
+            kind="navigator",
+            onnx=b"onnx",
+        )
+
+    def promote(self, model_id: str) -> None:
+        resp = self.http.post(
+            f"/v1/models/{model_id}/promote", json={"force": True}, headers=self.as_admin()
+        )
+        assert resp.status_code == 200, resp.text
+
+    def new_active_model_with_previous(self) -> str:
+        before, after = self.new_model(), self.new_model()
+        self.promote(before)
+        self.promote(after)
+        return after
 
     def new_key(self) -> str:
         resp = self.http.post("/v1/keys", json={"role": "device"}, headers=self.as_admin())
@@ -214,6 +247,20 @@ RECIPES: dict[tuple[str, str], Recipe] = {
         f"/v1/areas/{w.area_id}/collection-plan",
         json={"budget_m": 5000, "simulations": 5, "drives": 1},
     ),
+    ("POST", "/v1/areas/{area_id}/train"): lambda w: Request(
+        "POST",
+        f"/v1/areas/{w.area_id}/train",
+        json={"configs": [{"kind": "localizer", "name": "roles", "steps": 1}]},
+    ),
+    ("GET", "/v1/models"): _get("/v1/models"),
+    ("GET", "/v1/models/{model_id}"): _get("/v1/models/{w.model_id}"),
+    ("GET", "/v1/models/{model_id}/onnx"): _get("/v1/models/{w.model_id}/onnx"),
+    ("POST", "/v1/models/{model_id}/promote"): lambda w: Request(
+        "POST", f"/v1/models/{w.new_model()}/promote", json={"force": True, "reason": "roles"}
+    ),
+    ("POST", "/v1/models/{model_id}/rollback"): (
+        lambda w: Request("POST", f"/v1/models/{w.new_active_model_with_previous()}/rollback")
+    ),
 }
 
 
@@ -259,8 +306,10 @@ def world(tmp_path_factory: pytest.TempPathFactory, database_factory) -> Iterato
         lat, lon = LocalFrame(*ORIGIN).to_wgs84(150.0, -LANE_M)
         upload = tus.create(http, own.headers(), drive_ids[0], "gps", b"x" * 20)
         assert upload.status_code == 201, upload.text
-        yield World(
+        [version] = http.get(f"/v1/areas/{area_id}/maps", headers=own.headers("admin")).json()
+        world = World(
             http=http,
+            settings=settings,
             own=own,
             other=other,
             revoked_key=_revoked_admin_key(http, own),
@@ -270,7 +319,10 @@ def world(tmp_path_factory: pytest.TempPathFactory, database_factory) -> Iterato
             job_id=job["id"],
             node_id=node_id,
             route_from=f"{float(lat)},{float(lon)}",
+            map_version_id=version["id"],
         )
+        world.model_id = world.new_model()
+        yield world
 
 
 def _callers(world: World) -> Iterator[tuple[str, Caller, Role | None, str | None]]:
