@@ -207,6 +207,12 @@ def _pieces(
     return out
 
 
+def node_id(number: int) -> str:
+    """The id of an area's number-th node, as the API names an admin's new node
+    (app.areas.take_node_id); numbers are never reused within an area."""
+    return f"n{number}"
+
+
 def _named_proposals(
     conf: AreaMapConfig, nodes: AreaNodes, tracks: list[np.ndarray]
 ) -> tuple[list[Intersection], int]:
@@ -218,7 +224,7 @@ def _named_proposals(
     named = []
     for node in proposed:
         if node.node_id not in known_ids:
-            node = Intersection(f"n{number}", node.x_m, node.y_m, node.radius_m)
+            node = Intersection(node_id(number), node.x_m, node.y_m, node.radius_m)
             number += 1
         named.append(node)
     return named, number
