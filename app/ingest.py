@@ -95,6 +95,20 @@ def _check_gps(path: Path, head: bytes) -> tuple[str, Track]:
     return GPS_MEDIA_TYPES[fmt], track
 
 
+def _embedded_track(path: Path) -> Track | None:
+    """A GoPro video's own GPS; its telemetry comes from the client like any file (issue 19:
+    a corrupt GPMF track was a 500)."""
+    try:
+        return track_from_mp4(path)
+    except GpsError as exc:
+        raise _content_problem(
+            exc.code,
+            f"the video's embedded GPS (GoPro GPMF): {exc.detail}",
+            f"{exc.fix} Or upload the drive's GPS log (kind=gps) before the video.",
+            "video",
+        ) from exc
+
+
 def _store_blob(
     session: Session, storage: Storage, sha256: str, size: int, media_type: str, src: Path | bytes
 ) -> Blob:
@@ -172,7 +186,7 @@ def finalize_upload(
     if upload.kind == FileKind.video.value:
         media_type, info = _check_video(data_path, head, settings)
         if drive.track_sha256 is None or drive.track_source == "gpmf":
-            track = track_from_mp4(data_path)
+            track = _embedded_track(data_path)
         if track is not None:
             info["embedded_gps"] = gps_summary(track)
     else:

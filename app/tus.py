@@ -60,6 +60,8 @@ WRITEBACK_BYTES = 8 << 20
 # the file; keyed by upload id with the offset it covers. A restart just rereads once.
 RUNNING_SHA256: dict[str, tuple[int, Any]] = {}
 _SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")
+_CONTROL_CHARS = re.compile(r"[\x00-\x1f\x7f]")
+_UPLOAD_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
 def http_date(moment: datetime) -> str:
@@ -95,9 +97,7 @@ def parse_metadata(header: str | None) -> dict[str, str]:
                 field="Upload-Metadata",
             )
         try:
-            result[key] = (
-                base64.b64decode(parts[1], validate=True).decode() if len(parts) == 2 else ""
-            )
+            value = base64.b64decode(parts[1], validate=True).decode() if len(parts) == 2 else ""
         except (binascii.Error, UnicodeDecodeError) as exc:
             raise Problem(
                 400,
@@ -106,7 +106,37 @@ def parse_metadata(header: str | None) -> dict[str, str]:
                 fix="Base64-encode each metadata value.",
                 field=f"Upload-Metadata.{key}",
             ) from exc
+        # No metadata value needs a control character, and PostgreSQL cannot store NUL in
+        # text or JSON: refused here rather than failing as a 500 in the database (issue 19).
+        if _CONTROL_CHARS.search(value):
+            raise Problem(
+                400,
+                "invalid_metadata",
+                f"Upload-Metadata value of {key!r} contains control characters (NUL, newline...).",
+                fix="Send plain text values: file names without control characters.",
+                field=f"Upload-Metadata.{key}",
+            )
+        result[key] = value
     return result
+
+
+def safe_filename(value: str) -> str:
+    """The client's file name as a name only: its last path component, at most 255 chars.
+
+    A phone may send a full path (`/storage/emulated/0/DCIM/VID_1.mp4`) or a hostile one
+    (`../../etc/passwd`); the name is only ever metadata, but it is shown and exported, so it
+    is kept without directories. A name that is nothing but separators or dots is refused.
+    """
+    name = re.split(r"[/\\]", value)[-1].strip()
+    if name in ("", ".", ".."):
+        raise Problem(
+            400,
+            "invalid_filename",
+            f"Upload-Metadata filename {value[:80]!r} names no file.",
+            fix="Send the file's own name, e.g. VID_20260601.mp4.",
+            field="Upload-Metadata.filename",
+        )
+    return name[:255]
 
 
 def check_sha256_hex(value: str, field: str) -> str:
@@ -179,8 +209,17 @@ def parse_checksum(header: str | None) -> Checksum | None:
     return Checksum(parts[0], digest)
 
 
+def is_upload_id(value: str) -> bool:
+    """Upload ids are uuid4 hex (app.models.new_id). Anything else names no upload and is
+    never sent to the database: PostgreSQL refuses NUL in text, which was a 500 (issue 19)."""
+    return _UPLOAD_ID.match(value) is not None
+
+
 def partial_paths(root: str | Path, upload_id: str) -> list[Path]:
     """The partial data file and its lock file."""
+    if not is_upload_id(upload_id):
+        # Callers look the id up first; a path built from anything else could leave the root.
+        raise ValueError(f"not an upload id: {upload_id[:40]!r}")
     base = Path(root) / upload_id[:2]
     return [base / f"{upload_id}.part", base / f"{upload_id}.lock"]
 

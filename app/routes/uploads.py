@@ -33,10 +33,12 @@ from app.tus import (
     check_sha256_hex,
     check_tus_resumable,
     http_date,
+    is_upload_id,
     parse_checksum,
     parse_int_header,
     parse_metadata,
     partial_paths,
+    safe_filename,
     stream_body_to_file,
     upload_lock,
 )
@@ -142,7 +144,7 @@ def _validate_creation(
             fix="Check that this is the GPS log and not the video (kind=video).",
             field="Upload-Length",
         )
-    filename = _metadata_field(meta, "filename", "name")[:255]
+    filename = safe_filename(_metadata_field(meta, "filename", "name"))
     sha256 = check_sha256_hex(_metadata_field(meta, "sha256"), "Upload-Metadata.sha256")
     return drive_id, kind, filename, sha256
 
@@ -223,8 +225,10 @@ async def create_upload(
 
 
 def _load(session: Session, fleet_id: str, upload_id: str) -> Upload:
-    upload = session.scalar(
-        select(Upload).where(Upload.id == upload_id, Upload.fleet_id == fleet_id)
+    upload = (
+        session.scalar(select(Upload).where(Upload.id == upload_id, Upload.fleet_id == fleet_id))
+        if is_upload_id(upload_id)
+        else None
     )
     if upload is None:
         raise Problem(
@@ -457,7 +461,7 @@ def _live_detached(
 ) -> Upload:
     """The upload in its own short transaction (none is held while bytes stream)."""
     with session_scope(factory) as session:
-        upload = session.get(Upload, upload_id)
+        upload = session.get(Upload, upload_id) if is_upload_id(upload_id) else None
         if upload is None or (fleet_id is not None and upload.fleet_id != fleet_id):
             upload = _load(session, fleet_id or "", upload_id)  # raises the 404
         if upload.state in GONE_STATES:

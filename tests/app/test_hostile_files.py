@@ -10,11 +10,15 @@ and the parsing children stay under their address-space cap.
 """
 
 import base64
+import hashlib
 import os
+import resource
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 import pytest
@@ -95,11 +99,13 @@ def meta(**values: str) -> str:
 
 
 def send(
-    stack: Stack, drive_id: str, item: Item, **metadata: str
+    stack: Stack, drive_id: str, item: Item, metadata: dict[str, str] | None = None
 ) -> tuple[httpx.Response, str | None]:
-    """Create the upload and send the item in one PATCH; (the answer that ended it, url)."""
+    """Create the upload and send the item in one PATCH; (the answer that ended it, url).
+
+    `metadata` replaces or adds Upload-Metadata fields (drive_id, kind, filename, sha256)."""
     fields = {"drive_id": drive_id, "kind": item.kind, "filename": f"{item.name}.bin"}
-    fields.update(metadata)
+    fields.update(metadata or {})
     fields.setdefault("sha256", item.sha256())
     headers = {**stack.keys.headers(), **tus.TUS}
     created = stack.http.post(
@@ -299,3 +305,335 @@ def test_hostile_file_gets_a_clear_4xx(stack: Stack, corpus: dict[str, Item], na
     assert "root:" not in resp.text  # nothing of /etc/passwd comes back (XXE)
     assert body["detail"]
     assert_nothing_kept(stack, drive_id, url)
+
+
+def test_gopro_video_with_corrupt_telemetry_gets_a_clear_4xx(
+    stack: Stack, shared_data: Path
+) -> None:
+    """A real GoPro MP4 whose every GPMF packet header claims 256 KiB more than it holds: the
+    video itself probes fine, its embedded GPS cannot be read."""
+    data = bytearray((shared_data / "gopro_gpmf_walk" / "gopro_hero7_walk.mp4").read_bytes())
+    at = data.find(b"DEVC")
+    packets = 0
+    while at >= 0:
+        data[at + 4 : at + 8] = b"\x00\x04\xff\xff"  # nested, 4-byte samples, repeat 65535
+        packets += 1
+        at = data.find(b"DEVC", at + 4)
+    assert packets >= 10
+    item = Item("gpmf_corrupt", "video", expect((422, "malformed")), bytes(data))
+    drive_id = new_drive(stack.http, stack.keys)
+    resp, url = send(stack, drive_id, item)
+    assert_clear_problem(resp, item.expected)
+    assert_nothing_kept(stack, drive_id, url)
+
+
+# --------------------------------------------------------------------------- the protocol
+
+
+def _created(stack: Stack, data: bytes, kind: str = "gps") -> str:
+    drive_id = new_drive(stack.http, stack.keys)
+    resp = tus.create(stack.http, stack.keys.headers(), drive_id, kind, data, "p.csv")
+    assert resp.status_code == 201, resp.text
+    url: str = resp.headers["Location"]
+    return url
+
+
+def _patch(stack: Stack, url: str, offset: str, body: bytes, **extra: str) -> httpx.Response:
+    headers = {
+        **stack.keys.headers(),
+        **tus.TUS,
+        "Upload-Offset": offset,
+        "Content-Type": OFFSET_CT,
+        **extra,
+    }
+    return stack.http.patch(url, headers=headers, content=body)
+
+
+def _offset(stack: Stack, url: str) -> int:
+    resp = stack.http.head(url, headers={**stack.keys.headers(), **tus.TUS})
+    assert resp.status_code == 200, resp.status_code
+    return int(resp.headers["Upload-Offset"])
+
+
+@pytest.mark.parametrize(
+    ("length", "kind", "answer"),
+    [
+        ("TUS_MAX+1", "video", (413, "upload_too_large")),
+        ("GPS_MAX+1", "gps", (413, "gps_file_too_large")),
+        ("-1", "gps", (400, "invalid_upload_length")),
+        ("1e9", "gps", (400, "invalid_upload_length")),
+        ("9" * 40, "video", (400, "invalid_upload_length")),
+        ("", "gps", (400, "invalid_upload_length")),
+    ],
+)
+def test_upload_length_out_of_bounds(
+    stack: Stack, length: str, kind: str, answer: hc.Answer
+) -> None:
+    limits = {
+        "TUS_MAX+1": stack.settings.tus_max_size_bytes + 1,
+        "GPS_MAX+1": stack.settings.gps_max_size_bytes + 1,
+    }
+    value = str(limits.get(length, length))
+    fields = {"drive_id": new_drive(stack.http, stack.keys), "kind": kind, "filename": "x"}
+    resp = stack.http.post(
+        "/v1/uploads",
+        headers={
+            **stack.keys.headers(),
+            **tus.TUS,
+            "Upload-Length": value,
+            "Upload-Metadata": meta(**fields, sha256="0" * 64),
+        },
+    )
+    body = assert_clear_problem(resp, expect(answer))
+    assert body["field"] == "Upload-Length"
+
+
+def test_negative_overlapping_and_concurrent_offsets(stack: Stack) -> None:
+    data = _good_gps()
+    url = _created(stack, data)
+    for offset in ("-1", "+0", "0x0", "1.5", "1_0"):
+        resp = _patch(stack, url, offset, data[:10])
+        assert_clear_problem(resp, expect((400, "invalid_upload_offset")))
+    assert _patch(stack, url, "0", data[:100]).status_code == 204
+    # Overlapping what is stored, a gap after it, and far past the end: all 409, offset kept.
+    for offset in ("0", "50", "99", "101", str(len(data) + 10)):
+        resp = _patch(stack, url, offset, data[int(offset) % len(data) :][:10])
+        body = assert_clear_problem(resp, expect((409, "offset_mismatch")))
+        assert resp.headers["Upload-Offset"] == "100", body
+    assert _offset(stack, url) == 100
+
+    # A second PATCH while the first still streams: 423, and the first one's bytes stand.
+    first: list[httpx.Response] = []
+    locked = None
+    for _ in range(10):
+        release = threading.Event()
+
+        def slow_body(release: threading.Event = release) -> Iterator[bytes]:
+            yield data[100:150]
+            release.wait(30)
+            yield data[150:200]
+
+        first.clear()
+        thread = threading.Thread(
+            target=lambda: first.append(_patch_stream(stack, url, "100", slow_body()))
+        )
+        thread.start()
+        locked = _wait_locked(stack, url, data, first)
+        release.set()
+        thread.join(30)
+        if locked is not None:
+            break
+        # The first PATCH came while a probe held the lock (423 to it): once more.
+    assert locked is not None, "the first PATCH never held the lock"
+    assert_clear_problem(locked, expect((423, "upload_locked")))
+    assert first[0].status_code == 204, first[0].text
+    assert _offset(stack, url) == 200
+    assert _patch(stack, url, "200", data[200:]).status_code == 204
+    upload = stack.http.get(url, headers=stack.keys.headers()).json()
+    assert upload["state"] == "complete", upload
+
+
+def _patch_stream(stack: Stack, url: str, offset: str, body: Iterator[bytes]) -> httpx.Response:
+    headers = {
+        **stack.keys.headers(),
+        **tus.TUS,
+        "Upload-Offset": offset,
+        "Content-Type": OFFSET_CT,
+    }
+    with httpx.Client(base_url=str(stack.http.base_url), timeout=60) as other:
+        return other.patch(url, headers=headers, content=body)
+
+
+def _wait_locked(
+    stack: Stack, url: str, data: bytes, first: list[httpx.Response]
+) -> httpx.Response | None:
+    """PATCH at the same offset until one answers 423 while the first request streams.
+
+    Each try carries a wrong checksum, so one that gets in before the first keeps nothing
+    (460). None when the first request did not get the lock (it met a try's: 423)."""
+    wrong = base64.b64encode(hashlib.sha256(b"no").digest()).decode()
+    # A head start for the first request: each try holds the lock while it runs (fsync
+    # included), and a first request arriving then loses the race. Speed only, not a timing
+    # the test relies on: a lost race is retried.
+    threading.Event().wait(0.3)
+    for _ in range(50):
+        resp = _patch(stack, url, "100", data[100:150], **{"Upload-Checksum": f"sha256 {wrong}"})
+        if resp.status_code != 460:
+            return resp if not first else None
+        if first:
+            return None
+        threading.Event().wait(0.02)
+    return None
+
+
+def test_wrong_checksum_keeps_nothing(stack: Stack) -> None:
+    data = _good_gps()
+    url = _created(stack, data)
+    wrong = base64.b64encode(hashlib.sha256(b"something else").digest()).decode()
+    resp = _patch(stack, url, "0", data[:64], **{"Upload-Checksum": f"sha256 {wrong}"})
+    assert_clear_problem(resp, expect((460, "checksum_mismatch")))
+    assert _offset(stack, url) == 0
+    for header in ("md5 AAAA", "sha256", "sha256 not-base64!", "sha256 " + "A" * 5000):
+        resp = _patch(stack, url, "0", data[:64], **{"Upload-Checksum": header})
+        assert_clear_problem(
+            resp,
+            expect(
+                (400, "unsupported_checksum"), (400, "invalid_checksum"), (460, "checksum_mismatch")
+            ),
+        )
+        assert _offset(stack, url) == 0
+    right = base64.b64encode(hashlib.sha256(data).digest()).decode()
+    resp = _patch(stack, url, "0", data, **{"Upload-Checksum": f"sha256 {right}"})
+    assert resp.status_code == 204, resp.text
+
+
+def test_body_past_upload_length_keeps_nothing(stack: Stack) -> None:
+    data = _good_gps()
+    url = _created(stack, data)
+    resp = _patch(stack, url, "0", data + b"1780000099,60.2,24.9\n")
+    assert_clear_problem(resp, expect((413, "body_exceeds_length")))
+    assert _offset(stack, url) == 0
+
+
+def test_whole_file_hash_mismatch_is_refused(stack: Stack) -> None:
+    data = _good_gps()
+    drive_id = new_drive(stack.http, stack.keys)
+    item = Item("lying_sha256", "gps", expect((422, "sha256_mismatch")), data)
+    resp, url = send(stack, drive_id, item, {"sha256": hashlib.sha256(b"other").hexdigest()})
+    assert_clear_problem(resp, item.expected)
+    assert_nothing_kept(stack, drive_id, url)
+
+
+# --------------------------------------------------------------------------- names and ids
+
+
+TRAVERSAL_NAMES = [
+    "../../etc/passwd",
+    "../../../../../../../../tmp/navloc-escape",
+    "/etc/passwd",
+    "..\\..\\windows\\win.ini",
+    "a/../../b.csv",
+    "OUTSIDE",  # replaced by an absolute path into the test's root, outside the storage
+]
+
+
+@pytest.mark.parametrize("name", TRAVERSAL_NAMES)
+def test_path_in_filename_stays_a_name(stack: Stack, name: str) -> None:
+    """A filename is metadata, never a path: the upload is judged on its bytes, the name is
+    kept as its last component only, and nothing is written where it points."""
+    target = stack.root / "outside" / "escape.csv"
+    filename = str(target) if name == "OUTSIDE" else name
+    drive_id = new_drive(stack.http, stack.keys)
+    # Bytes of its own per name (one more fix), so each upload stores a blob of its own.
+    extra = f"{hc.T0_S + 100 + TRAVERSAL_NAMES.index(name)},60.2,24.9\n".encode()
+    item = Item("traversal", "gps", expect(), _good_gps() + extra)
+    resp, _ = send(stack, drive_id, item, {"filename": filename})
+    assert resp.status_code == 204, resp.text
+    drive = stack.http.get(f"/v1/drives/{drive_id}", headers=stack.keys.headers()).json()
+    stored = drive["files"][0]["filename"]
+    assert "/" not in stored and "\\" not in stored and stored not in ("", ".", ".."), stored
+    assert not target.exists()
+    assert not Path("/tmp/navloc-escape").exists()
+    assert files_outside_storage(stack) == []
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "answer"),
+    [
+        ("filename", "a\0b.csv", (400, "invalid_metadata")),
+        ("filename", "\0", (400, "invalid_metadata")),
+        ("filename", "..", (400, "invalid_filename")),
+        ("filename", "../", (400, "invalid_filename")),
+        ("drive_id", "../../etc/passwd", (404, "drive_not_found")),
+        ("drive_id", "/etc/passwd", (404, "drive_not_found")),
+        ("drive_id", "abc\0def", (400, "invalid_metadata")),
+        ("kind", "video\0", (400, "invalid_metadata")),
+    ],
+)
+def test_hostile_metadata_gets_a_clear_4xx(
+    stack: Stack, field: str, value: str, answer: hc.Answer
+) -> None:
+    drive_id = new_drive(stack.http, stack.keys)
+    item = Item("metadata", "gps", expect(answer), _good_gps())
+    resp, url = send(stack, drive_id, item, {field: value})
+    assert url is None  # refused at creation
+    body = assert_clear_problem(resp, item.expected)
+    assert body["field"].startswith("Upload-Metadata"), body
+    assert_nothing_kept(stack, drive_id, None)
+
+
+@pytest.mark.parametrize(
+    "upload_id",
+    ["../../etc/passwd", "..", "/etc/passwd", "abc\0def", "%00", "a" * 5000, "ZZ" + "0" * 30],
+)
+def test_hostile_upload_id_is_not_found(stack: Stack, upload_id: str) -> None:
+    url = "/v1/uploads/" + quote(upload_id, safe="")
+    headers = {**stack.keys.headers(), **tus.TUS}
+    answers = [
+        stack.http.head(url, headers=headers),
+        stack.http.get(url, headers=headers),
+        stack.http.delete(url, headers=headers),
+        _patch(stack, url, "0", b"x"),
+    ]
+    for resp in answers:
+        assert resp.status_code == 404, (resp.request.method, resp.status_code, resp.text)
+        if resp.request.method != "HEAD":
+            # A path that is no upload route at all gets the router's plain not_found.
+            assert resp.headers["content-type"].startswith(PROBLEM_CT), resp.headers
+            assert resp.json()["code"] in ("upload_not_found", "not_found"), resp.text
+    assert files_outside_storage(stack) == []
+    # Nothing was created for the id, not even a lock file.
+    assert not [p for p in stack.settings.resolved_upload_dir.rglob("*") if "etc" in p.name]
+
+
+# --------------------------------------------------------------------------- big items
+
+
+def _status_kib(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise LookupError(field)
+
+
+def _reset_peak_rss() -> None:
+    """VmHWM back to the current RSS (Linux clear_refs 5), so the peak is this item's."""
+    Path("/proc/self/clear_refs").write_text("5")
+
+
+BIG_ITEMS = {
+    "nmea_garbage_50mb": lambda: Item(
+        "nmea_garbage_50mb",
+        "gps",
+        expect((422, "malformed"), (422, "too_few_points"), (422, "too_complex")),
+        chunks=hc.garbage_nmea(50 * MIB, seed=19),
+        size_bytes=50 * MIB,
+    ),
+    "csv_1e6_identical_rows": lambda: Item(
+        "csv_1e6_identical_rows",
+        "gps",
+        expect((422, "too_few_points"), (422, "too_complex")),
+        chunks=hc.identical_rows(10**6)[0],
+        size_bytes=hc.identical_rows(10**6)[1],
+    ),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(BIG_ITEMS))
+def test_big_hostile_file_is_refused_in_bounded_memory(stack: Stack, name: str) -> None:
+    item = BIG_ITEMS[name]()
+    drive_id = new_drive(stack.http, stack.keys)
+    _reset_peak_rss()
+    rss_before_kib = _status_kib("VmRSS")
+    resp, url = send(stack, drive_id, item)
+    growth_mib = (_status_kib("VmHWM") - rss_before_kib) / 1024
+    children_peak_mib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(
+        f"{name}: server RSS growth {growth_mib:.0f} MiB, children peak {children_peak_mib:.0f} MiB"
+    )
+    assert_clear_problem(resp, item.expected)
+    assert_nothing_kept(stack, drive_id, url)
+    assert growth_mib < SERVER_RSS_GROWTH_MIB
+    # The parsing child runs under RLIMIT_AS = probe_memory_mb, so its RSS cannot pass it.
+    assert children_peak_mib < stack.settings.probe_memory_mb
