@@ -10,6 +10,7 @@ these labels, never on the world's truth; the truth is kept apart, per frame, fo
 
     out_dir/manifest.json          DriveRecords (ml.data.record): train and test drives
     out_dir/map.json               the map document (ml.roadmap.mapjson), area frame
+    out_dir/map_build/             ml.roadmap.build_area_map's folder (as the map.build job)
     out_dir/drives/<drive>/        annotate_drive's output (frames/, labels.npz, report.json)
     out_dir/labels/<drive>.npz     labels refined against the map, area frame
     out_dir/truth/<drive>.npz      per frame: true_x_m, true_y_m, true_heading_rad, occluded
@@ -23,6 +24,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -36,11 +38,17 @@ from ml.drive_annotation import LABELS, REPORT, DriveAnnotationConfig, annotate_
 from ml.frames import FramesConfig
 from ml.geo import LocalFrame
 from ml.gps import parse_gps
-from ml.roadmap.align import build_map_aligned
+from ml.roadmap.build import (
+    MAP_JSON,
+    AreaDrive,
+    AreaFrame,
+    AreaMapConfig,
+    AreaMapResult,
+    AreaNodes,
+    build_area_map,
+)
 from ml.roadmap.fit import MapBuildConfig
-from ml.roadmap.graph import Intersection, NodeIndex
-from ml.roadmap.mapjson import map_json_bytes, road_map_to_json
-from ml.roadmap.refine import clip_passes, drive_corrections, refine_labels, sampled_passes
+from ml.roadmap.graph import Intersection
 from ml.track import Track
 
 FloatArray = npt.NDArray[np.float64]
@@ -48,7 +56,8 @@ Progress = Callable[[str], None]
 
 MANIFEST = "manifest.json"
 MAP = "map.json"
-MAP_SAMPLE_DT_S = 0.1  # as the map.build job: smoothed tracks ~1 m apart at town speeds
+BUILD = "map_build"  # ml.roadmap.build's folder (map, corrections, refined labels, result)
+WHOLE_WORLD_M = (-1e7, -1e7, 1e7, 1e7)  # the world is one area
 # A junction disc is the paved shape's extent plus the GPS error, clipped (bench/map_world.py).
 GPS_MARGIN_M = 5.0
 MIN_RADIUS_M = 10.0
@@ -167,19 +176,23 @@ def _build_map(
     nodes: list[Intersection],
     config: MapBuildConfig,
     out_dir: Path,
-) -> dict[str, object]:
-    """The map from every drive's GPS (as map.build does); returns each drive's correction."""
-    owners, times, tracks = [], [], []
-    box = (-1e9, -1e9, 1e9, 1e9)  # the whole world is one area
-    for drive in drives:
-        for t, xy in clip_passes(sampled_passes(drive.track, frame, MAP_SAMPLE_DT_S), box):
-            owners.append(drive.name)
-            times.append(t)
-            tracks.append(xy)
-    road_map, aligned = build_map_aligned(tracks, NodeIndex.build(nodes), config)
-    doc = road_map_to_json(road_map, frame, {"area_id": "benchmark", "node_source": "true"})
-    (out_dir / MAP).write_bytes(map_json_bytes(doc))
-    return dict(drive_corrections(owners, times, tracks, aligned))
+) -> AreaMapResult:
+    """The area map from every drive's GPS and GPS-only labels, by the map.build job's own
+    step (ml.roadmap.build) on the world's true nodes; the map document is copied to MAP."""
+    annotated = [
+        AreaDrive(
+            d.name,
+            d.track,
+            out_dir / "drives" / d.name / LABELS,
+            out_dir / "drives" / d.name / REPORT,
+        )
+        for d in drives
+    ]
+    area = AreaFrame("benchmark", frame, WHOLE_WORLD_M)
+    known = AreaNodes(accepted=tuple(nodes), known=tuple(nodes), next_node_number=1)
+    build_dir = build_area_map(AreaMapConfig(build=config), annotated, known, area, out_dir / BUILD)
+    shutil.copyfile(build_dir / MAP_JSON, out_dir / MAP)
+    return AreaMapResult.load(build_dir)
 
 
 def complete_drives(world_dir: Path) -> list[str]:
@@ -214,24 +227,23 @@ def prepare_world(
     frame, nodes = true_nodes(world_dir)
     drives = _drives(world_dir)
     annotate_world_drives(drives, out_dir, config, say)
-    corrections = None
+    built = None
     if not (out_dir / MAP).is_file() or any(
         not (out_dir / "labels" / f"{d.name}.npz").is_file() for d in drives
     ):
         say(f"building the map on {len(nodes)} true nodes")
-        corrections = _build_map(drives, frame, nodes, config.map_build, out_dir)
+        built = _build_map(drives, frame, nodes, config.map_build, out_dir)
     records = []
     for drive in drives:
         annotated = out_dir / "drives" / drive.name
         report = json.loads((annotated / REPORT).read_text())
         labels_path = out_dir / "labels" / f"{drive.name}.npz"
-        if corrections is not None:
-            with np.load(annotated / LABELS) as npz:
+        if built is not None:
+            # Refined where the map build could estimate the drive's error, else GPS-only.
+            refined = built.refined.get(drive.name)
+            source = refined.path if refined is not None else annotated / LABELS
+            with np.load(source) as npz:
                 labels = {k: npz[k] for k in npz.files}
-            label_frame = LocalFrame.from_dict(report["local_frame"])
-            correction = corrections.get(drive.name)
-            if correction is not None:
-                labels = refine_labels(labels, label_frame, correction, frame)  # type: ignore[arg-type]
             _save_npz(labels_path, _to_area_frame(labels, frame))
         truth_path = out_dir / "truth" / f"{drive.name}.npz"
         if not truth_path.is_file():
