@@ -1,0 +1,1 @@
+"""The nets: shared blocks, the localizers and the navigation nets, with their budgets."""
