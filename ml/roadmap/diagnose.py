@@ -213,9 +213,9 @@ def _classes(
 
 
 def _truth_junctions(gt: GraphSamples) -> IntArray:
-    """Samples of truth junctions of degree >= 3 (the first n_junctions samples are nodes)."""
-    deg = np.diff(gt.links.indptr)[: gt.n_junctions]
-    return np.flatnonzero(deg >= 3).astype(np.int64)
+    """Samples of truth junctions of degree >= 3 (junction samples have no chain)."""
+    deg = np.diff(gt.links.indptr)
+    return np.flatnonzero((gt.chain < 0) & (deg >= 3)).astype(np.int64)
 
 
 def _branch_probes(gt: GraphSamples, j: int, probe_m: float) -> list[tuple[int, float]]:

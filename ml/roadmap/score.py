@@ -128,10 +128,16 @@ class RoadGraph:
             link = coo_matrix(
                 (np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)
             ).tocsr()
-            _, label = connected_components(link, directed=False)
+            n_comp, comp = connected_components(link, directed=False)
+            # Number merged vertices in the order of their first member: the graph keeps the
+            # input's vertex order, and with it the order of chains and samples.
+            first = np.full(n_comp, n, dtype=np.int64)
+            np.minimum.at(first, comp, np.arange(n))
+            rank = np.empty(n_comp, dtype=np.int64)
+            rank[np.argsort(first)] = np.arange(n_comp)
+            label = rank[comp]
         else:
-            label = np.arange(n)
-        label = np.asarray(label, dtype=np.int64)
+            label = np.arange(n, dtype=np.int64)
         # A merged vertex sits at its members' mean: they are within snap_m of each other.
         count = np.bincount(label, minlength=int(label.max(initial=-1)) + 1)
         merged = (
@@ -226,7 +232,7 @@ def _chains(graph: RoadGraph) -> tuple[list[list[int]], BoolArray]:
 class GraphSamples:
     """A graph's samples and the graph of them.
 
-    xy_m: (S, 2) samples; the first n_junctions are the junctions / dead ends.
+    xy_m: (S, 2) samples; the last n_junctions are the junctions / dead ends.
     chain: (S,) the chain of each sample, -1 for a junction.
     links: (S, S) sparse, symmetric: arc length between neighbouring samples along a chain.
     """
@@ -253,25 +259,30 @@ class GraphSamples:
 
 
 def sample_graph(graph: RoadGraph, step_m: float) -> GraphSamples:
-    """Samples every <= step_m along each chain, one per junction (module docstring)."""
+    """Samples every <= step_m along each chain, one per junction (module docstring).
+
+    Order: each chain's interior samples, chain by chain, then the junctions. The TOPO seeds
+    are a random draw of sample indices, and this is the order the benchmark's scorer lists
+    them in: with the same RNG seed both draw the same seeds (the spread of TOPO F1 between
+    seeds is 0.02 on a map with gaps, twice the agreement asked of the two).
+    """
     chains, junction = _chains(graph)
+    lines = [graph.xy_m[path] for path in chains]
+    cums = [np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(x, axis=0).T)))) for x in lines]
+    # 1e-9: a chain of exactly k steps gets k pieces, not k + 1 from rounding.
+    pieces = [max(1, math.ceil(float(c[-1]) / step_m - 1e-9)) for c in cums]
+    n_interior = sum(n - 1 for n in pieces)
     junctions = np.flatnonzero(junction)
     sample_of = np.full(len(graph.xy_m), -1, dtype=np.int64)
-    sample_of[junctions] = np.arange(len(junctions))
-    pts: list[FloatArray] = [graph.xy_m[junctions]]
-    chain_of: list[IntArray] = [np.full(len(junctions), -1, dtype=np.int64)]
+    sample_of[junctions] = n_interior + np.arange(len(junctions))
+    pts: list[FloatArray] = []
+    chain_of: list[IntArray] = []
     a_ids: list[IntArray] = []
     b_ids: list[IntArray] = []
     weights: list[FloatArray] = []
-    count = len(junctions)
-    total_m = 0.0
-    for c, path in enumerate(chains):
-        line = graph.xy_m[path]
-        cum = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))))
+    count = 0
+    for c, (path, line, cum, n) in enumerate(zip(chains, lines, cums, pieces, strict=True)):
         length = float(cum[-1])
-        total_m += length
-        # 1e-9: a chain of exactly k steps gets k pieces, not k + 1 from rounding.
-        n = max(1, math.ceil(length / step_m - 1e-9))
         s = length * np.arange(1, n) / n
         pts.append(np.stack([np.interp(s, cum, line[:, k]) for k in range(2)], axis=1))
         chain_of.append(np.full(n - 1, c, dtype=np.int64))
@@ -282,8 +293,11 @@ def sample_graph(graph: RoadGraph, step_m: float) -> GraphSamples:
         a_ids.append(ids[:-1])
         b_ids.append(ids[1:])
         weights.append(np.full(n, length / n))
-    xy = np.concatenate(pts) if pts else np.zeros((0, 2))
+    pts.append(graph.xy_m[junctions])
+    chain_of.append(np.full(len(junctions), -1, dtype=np.int64))
+    xy = np.concatenate(pts)
     links = _link_matrix(a_ids, b_ids, weights, len(xy))
+    total_m = float(sum(float(c[-1]) for c in cums))
     return GraphSamples(xy, len(junctions), np.concatenate(chain_of), links, total_m)
 
 

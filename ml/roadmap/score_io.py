@@ -46,7 +46,8 @@ _FIX_CRS = "Pass --crs EPSG:N, the projected CRS (metres) of the CSV files and x
 
 @dataclass(frozen=True)
 class GraphFile:
-    """A graph as read, before projection: polylines and the CRS they are in.
+    """A graph as read, before projection: polylines, or vertices and edges (CSV), and the
+    CRS they are in.
 
     crs None: metres in the (unnamed) scoring CRS, as mapconstruction CSV files are.
     """
@@ -54,6 +55,11 @@ class GraphFile:
     name: str
     lines: list[FloatArray]
     crs: str | None
+    vertices: FloatArray | None = None  # (N, 2), with edges (E, 2) indices, instead of lines
+    edges: IntArray | None = None
+
+    def points(self) -> list[FloatArray]:
+        return self.lines if self.vertices is None else [self.vertices]
 
 
 def _numbers(path: Path, field: str, min_cols: int) -> list[tuple[int, list[str]]]:
@@ -79,7 +85,7 @@ def _numbers(path: Path, field: str, min_cols: int) -> list[tuple[int, list[str]
 
 
 def read_mapconstruction(vertices: Path, edges: Path, field: str) -> GraphFile:
-    """mapconstruction.org vertices / edges files as one two-point line per edge."""
+    """mapconstruction.org vertices / edges files, vertices in the file's order."""
     xy: dict[str, tuple[float, float]] = {}
     for k, (lineno, cols) in enumerate(_numbers(vertices, field, 3)):
         try:
@@ -92,7 +98,8 @@ def read_mapconstruction(vertices: Path, edges: Path, field: str) -> GraphFile:
                 f"{vertices.name} line {lineno}: x, y {cols[1:3]} are not numbers",
                 "Write vertices as 'id,x,y' in metres.",
             ) from None
-    lines: list[FloatArray] = []
+    index = {v: i for i, v in enumerate(xy)}
+    pairs: list[tuple[int, int]] = []
     for k, (lineno, cols) in enumerate(_numbers(edges, field, 3)):
         u, v = cols[1], cols[2]
         if u not in xy or v not in xy:
@@ -104,8 +111,10 @@ def read_mapconstruction(vertices: Path, edges: Path, field: str) -> GraphFile:
                 f"{vertices.name}",
                 "Pass the vertices file that goes with the edges file.",
             )
-        lines.append(np.array([xy[u], xy[v]], dtype=np.float64))
-    return GraphFile(edges.name, lines, None)
+        pairs.append((index[u], index[v]))
+    xy_m = np.array(list(xy.values()), dtype=np.float64).reshape(-1, 2)
+    e = np.array(pairs, dtype=np.int64).reshape(-1, 2)
+    return GraphFile(edges.name, [], None, xy_m, e)
 
 
 def _geojson_crs(doc: dict[str, Any]) -> str:
@@ -224,7 +233,7 @@ class MetricFrame:
             self.crs = only
         elif named:
             lon_lat = np.concatenate(
-                [_to_wgs84(x, g.crs) for g in around if g.crs is not None for x in g.lines]
+                [_to_wgs84(x, g.crs) for g in around if g.crs is not None for x in g.points()]
             )
             self.local = LocalFrame.for_points(lon_lat[:, 1], lon_lat[:, 0])
 
@@ -246,6 +255,8 @@ class MetricFrame:
         return np.stack((np.asarray(x), np.asarray(y)), axis=1)
 
     def graph(self, g: GraphFile, snap_m: float) -> RoadGraph:
+        if g.vertices is not None and g.edges is not None:
+            return RoadGraph.from_edges(self.project(g.vertices, g.crs), g.edges, snap_m)
         return RoadGraph.from_lines([self.project(x, g.crs) for x in g.lines], snap_m)
 
     def describe(self) -> str:
