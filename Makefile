@@ -29,7 +29,8 @@ test-fast: venv
 
 # The deeper profile of tests/app/test_fuzz.py (CI runs it with a few examples per operation).
 fuzz: venv
-	NAVLOC_FUZZ_EXAMPLES=$${NAVLOC_FUZZ_EXAMPLES:-150} $(BIN)/pytest -q tests/app/test_fuzz.py $(PYTEST_ARGS)
+	NAVLOC_FUZZ_EXAMPLES=$${NAVLOC_FUZZ_EXAMPLES:-150} NAVLOC_FUZZ_RANDOM=1 \
+		$(BIN)/pytest -q tests/app/test_fuzz.py --timeout 3600 $(PYTEST_ARGS)
 
 lint: venv
 	$(BIN)/ruff check .

@@ -8,7 +8,8 @@ and a fix. Path ids are drawn from the fuzzer's values and from real objects of 
 fleet (a drive, an upload, an area, a job), so requests also reach past the 404s.
 
 NAVLOC_FUZZ_EXAMPLES sets the examples per operation and caller: small in CI (the default keeps
-this file within ~3 minutes on 2 cores), larger in `make fuzz`.
+this file within ~3 minutes on 2 cores), larger and with fresh random cases
+(NAVLOC_FUZZ_RANDOM=1) in `make fuzz`.
 """
 
 import os
@@ -34,6 +35,7 @@ from schemathesis.specs.openapi.checks import (
 )
 
 from app.config import Settings
+from app.db import migrate
 from app.main import create_app
 from app.models import Role
 from app.server import serve_in_thread
@@ -42,6 +44,8 @@ from tests import tus_helpers as tus
 from tests.conftest import drive_body, make_settings, new_fleet
 
 FUZZ_EXAMPLES = int(os.environ.get("NAVLOC_FUZZ_EXAMPLES", "8"))
+# CI replays the same cases every run; `make fuzz` draws new ones each time.
+FUZZ_RANDOM = os.environ.get("NAVLOC_FUZZ_RANDOM", "") == "1"
 CALLERS = ["none", *(r.value for r in Role)]
 PROBLEM_CT = "application/problem+json"
 
@@ -57,8 +61,6 @@ class World:
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory: pytest.TempPathFactory, database_factory) -> Iterator[World]:  # type: ignore[no-untyped-def]
-    from app.db import migrate
-
     settings: Settings = make_settings(tmp_path_factory.mktemp("fuzz"), database_factory())
     migrate(settings)
     fleet = new_fleet(settings)
@@ -131,7 +133,8 @@ CHECKS = [
     max_examples=FUZZ_EXAMPLES,
     deadline=None,
     suppress_health_check=list(HealthCheck),
-    derandomize=True,
+    derandomize=not FUZZ_RANDOM,
+    database=None,
 )
 def test_fuzzed_api(case: Case, data: st.DataObject, caller: str, world: World) -> None:
     for name in list(case.path_parameters or {}):
