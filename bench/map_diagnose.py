@@ -76,11 +76,37 @@ def worst_window(result: ScoreResult, window_m: float) -> tuple[float, float]:
     return float(corner[0]), float(corner[1])
 
 
+def save_window(
+    result: ScoreResult,
+    traces: list[FloatArray],
+    marks: dict[str, FloatArray],
+    title: str,
+    corner: tuple[float, float],
+    path: Path,
+) -> Path:
+    """The score figure cut to the WINDOW_M square at corner."""
+    fig = score_figure(result, traces, title=f"{title} {WINDOW_M:g} m at {corner}", marks=marks)
+    ax = fig.axes[0]
+    ax.set_xlim(corner[0], corner[0] + WINDOW_M)
+    ax.set_ylim(corner[1], corner[1] + WINDOW_M)
+    fig.savefig(path, dpi=110, metadata={"Software": None})
+    return path
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--map", type=Path, required=True, help="the map's centreline GeoJSON")
     ap.add_argument("--out", type=Path, default=None, help="plots and JSON here")
     ap.add_argument("--name", default="navloc proposed nodes", help="label of the map")
+    ap.add_argument(
+        "--window",
+        type=float,
+        nargs=2,
+        action="append",
+        default=[],
+        metavar=("X0", "Y0"),
+        help="also plot the 600 m window with this lower-left corner (scoring CRS metres)",
+    )
     a = ap.parse_args()
     out = a.out or Path(tempfile.mkdtemp(prefix="map_diagnose_"))
     out.mkdir(parents=True, exist_ok=True)
@@ -117,12 +143,11 @@ def main() -> int:
     marks = {k: diag.junction_xy_m[k] for k in MARK_STYLE}
     whole = plot_score(result, out / "score.png", traces, title=a.name, marks=marks)
     x0, y0 = worst_window(result, WINDOW_M)
-    fig = score_figure(result, traces, title=f"{a.name}, worst {WINDOW_M:g} m", marks=marks)
-    ax = fig.axes[0]
-    ax.set_xlim(x0, x0 + WINDOW_M)
-    ax.set_ylim(y0, y0 + WINDOW_M)
-    worst = out / "score_worst.png"
-    fig.savefig(worst, dpi=110, metadata={"Software": None})
+    worst = save_window(
+        result, traces, marks, f"{a.name}, worst", (x0, y0), out / "score_worst.png"
+    )
+    for k, corner in enumerate(a.window):
+        save_window(result, traces, marks, a.name, tuple(corner), out / f"score_window{k}.png")
     summary = {
         "map": str(a.map),
         "score": s.to_dict(),

@@ -4,8 +4,11 @@ Every sample of both graphs gets one class (ml.roadmap.score's samples, 5 m apar
 
 truth samples (what costs recall)
 - ``matched``: GEO matched it;
-- ``misplaced``: unmatched, but a map line runs alongside (within ``near_m`` and
-  ``parallel_deg`` of its direction): the road is drawn, off by more than the match distance;
+- ``one_for_two``: unmatched though a map line runs alongside within the match distance (and
+  ``parallel_deg`` of its direction): that line is taken by another truth line, i.e. the
+  truth has two lines (a divided road's carriageways, as OSM draws them) where the map has one;
+- ``misplaced``: unmatched, a map line alongside within ``near_m``: the road is drawn, off by
+  more than the match distance;
 - ``stops_short``: the other unmatched samples, in a piece at most ``short_m`` long that
   touches a truth junction's ``junction_m`` disc: the map's roads stop before the junction
   (or cut across it);
@@ -15,8 +18,9 @@ map samples (what costs precision)
 - ``matched``;
 - ``twice``: unmatched though a truth road runs alongside within the match distance: that
   truth is already taken by another map line, i.e. the road is drawn twice (parallel lines);
-- ``misplaced``: unmatched, truth within ``near_m`` (off, or across the truth's direction);
-- ``spurious``: nothing of the truth within ``near_m``.
+- ``misplaced``: unmatched, a truth road alongside within ``near_m``: drawn off to the side;
+- ``spurious``: the rest: no truth road runs alongside within ``near_m`` (lines across the
+  truth's direction, lines beyond its ends, lines far from it).
 
 Neighbouring samples of one class are one piece; pieces are counted by length. Junctions are
 checked apart: at each truth junction (degree >= 3) a probe ``probe_m`` out along each branch;
@@ -44,7 +48,7 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
-TRUTH_CLASSES = ("matched", "misplaced", "stops_short", "missed")
+TRUTH_CLASSES = ("matched", "one_for_two", "misplaced", "stops_short", "missed")
 MAP_CLASSES = ("matched", "twice", "misplaced", "spurious")
 JUNCTION_CLASSES = ("ok", "branch_missing", "broken", "unmapped")
 
@@ -194,6 +198,7 @@ def _classes(
     hit[result.map_match[result.map_match >= 0]] = True
     t_cls = np.full(len(gt.xy_m), TRUTH_CLASSES.index("missed"), dtype=np.int64)
     t_cls[~hit & t_along & (t_other[0] <= config.near_m)] = TRUTH_CLASSES.index("misplaced")
+    t_cls[~hit & t_along & (t_other[0] <= match_m)] = TRUTH_CLASSES.index("one_for_two")
     t_cls[hit] = TRUTH_CLASSES.index("matched")
     junction_xy = gt.xy_m[_truth_junctions(gt)]
     idx = np.flatnonzero(t_cls == TRUTH_CLASSES.index("missed"))
@@ -206,7 +211,8 @@ def _classes(
         t_cls[idx[short[label]]] = TRUTH_CLASSES.index("stops_short")
 
     m_cls = np.full(len(mp.xy_m), MAP_CLASSES.index("spurious"), dtype=np.int64)
-    m_cls[m_other[0] <= config.near_m] = MAP_CLASSES.index("misplaced")
+    m_along &= ~_at_chain_end(mp.xy_m, m_other[1], result.truth)
+    m_cls[m_along & (m_other[0] <= config.near_m)] = MAP_CLASSES.index("misplaced")
     m_cls[m_along & (m_other[0] <= match_m)] = MAP_CLASSES.index("twice")
     m_cls[result.map_match >= 0] = MAP_CLASSES.index("matched")
     return t_cls, m_cls
@@ -324,6 +330,7 @@ def diagnose(
 ROWS = (
     ("roads missed", "truth", "missed"),
     ("roads drawn twice (parallel lines)", "map", "twice"),
+    ("one line for two truth lines (divided road)", "truth", "one_for_two"),
     ("roads stopping short of a junction", "truth", "stops_short"),
     ("spurious roads", "map", "spurious"),
     ("misplaced geometry (truth side)", "truth", "misplaced"),

@@ -58,3 +58,12 @@ def test_config_validates_itself() -> None:
         DiagnoseConfig(bins_m=(100.0, 25.0))
     with pytest.raises(ValueError, match="join_slack"):
         DiagnoseConfig(join_slack=0.5)
+
+
+def test_one_line_for_a_divided_road_is_told_apart_from_a_miss() -> None:
+    road = town.truth_lines()[:3]  # one straight 600 m road ...
+    carriageways = [line + np.array([0.0, dy]) for line in road for dy in (-4.0, 4.0)]
+    d = run(road, carriageways)  # ... drawn once, against a truth of two lines 8 m apart
+    one_for_two = d.get("truth", "one_for_two").length_m.sum()
+    assert one_for_two == pytest.approx(600.0, abs=40.0)
+    assert d.get("truth", "missed").length_m.sum() < 30.0
