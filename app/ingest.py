@@ -16,7 +16,8 @@ from app.jobkinds import annotate_drive_spec
 from app.jobs import JobQueue
 from app.models import Blob, Drive, DriveFile, DriveState, FileKind, Upload, UploadState
 from app.storage import Storage, blob_key
-from ml.gps import GpsError, parse_gps, sniff_gps_format, track_from_mp4
+from ml.gps import GpsError, sniff_gps_format, track_from_mp4
+from ml.gps.sandbox import ParseLimits, parse_gps_file
 from ml.track import Track, write_track_csv
 from ml.video import VideoError, VideoLimits, probe_video, sniff_video_container
 
@@ -41,6 +42,11 @@ def video_limits(settings: Settings) -> VideoLimits:
         timeout_s=settings.probe_timeout_s,
         max_memory_mb=settings.probe_memory_mb,
     )
+
+
+def gps_limits(settings: Settings) -> ParseLimits:
+    # The video probe's limits: both bound one child parsing one untrusted upload.
+    return ParseLimits(timeout_s=settings.probe_timeout_s, max_memory_mb=settings.probe_memory_mb)
 
 
 def _content_problem(code: str, detail: str, fix: str, kind: str) -> Problem:
@@ -76,7 +82,7 @@ def _check_video(path: Path, head: bytes, settings: Settings) -> tuple[str, dict
     return VIDEO_MEDIA_TYPES.get(container, "video/" + container), info.to_json()
 
 
-def _check_gps(path: Path, head: bytes) -> tuple[str, Track]:
+def _check_gps(path: Path, head: bytes, settings: Settings) -> tuple[str, Track]:
     fmt = sniff_gps_format(head)
     if fmt is None:
         hint = " It is a video: upload it with kind=video." if sniff_video_container(head) else ""
@@ -89,7 +95,7 @@ def _check_gps(path: Path, head: bytes) -> tuple[str, Track]:
             field="file (gps)",
         )
     try:
-        track = parse_gps(path.read_bytes(), fmt)
+        track = parse_gps_file(path, fmt, gps_limits(settings))
     except GpsError as exc:
         raise _content_problem(exc.code, exc.detail, exc.fix, "gps") from exc
     return GPS_MEDIA_TYPES[fmt], track
@@ -190,7 +196,7 @@ def finalize_upload(
         if track is not None:
             info["embedded_gps"] = gps_summary(track)
     else:
-        media_type, track = _check_gps(data_path, head)
+        media_type, track = _check_gps(data_path, head, settings)
         info = gps_summary(track)
 
     _store_blob(session, storage, file_sha256, upload.length_bytes, media_type, data_path)
