@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -40,8 +41,10 @@ from app.main import create_app
 from app.models import Blob, Drive, DriveFile, Upload, UploadState, utcnow
 from app.server import free_port, serve_in_thread
 from app.storage import blob_key, sha256_file
-from app.sweep import sweep_expired_uploads
+from app.sweep import sweep_expired_uploads, sweep_orphan_partials
+from app.tus import partial_paths
 from ml.sim.synthetic_video import write_test_video
+from tests import tus_helpers as tus
 from tests.app.cutproxy import CutProxy
 from tests.conftest import FleetKeys, drive_body, make_settings, new_fleet
 
@@ -445,3 +448,65 @@ def test_server_killed_mid_upload_resumes_after_restart(
         server.stop()
     assert expire_and_sweep(settings) <= sum(o.creations - 1 for o in outcomes)
     check_nothing_left_over(settings, sources)
+
+
+def test_sweep_frees_partials_that_no_unfinished_upload_owns(
+    stack: tuple[Settings, FleetKeys], tmp_path: Path
+) -> None:
+    """A process killed between committing an upload's end and unlinking its partial file
+    leaves the file behind; the sweep removes it, and never a live upload's bytes."""
+    settings, keys = stack
+    root = settings.resolved_upload_dir
+    gps = write_gps(tmp_path / "a.csv", "csv", 50, seed=1).read_bytes()
+    other = write_gps(tmp_path / "b.csv", "csv", 60, seed=2).read_bytes()
+    with (
+        serve_in_thread(create_app(settings)) as base_url,
+        httpx.Client(base_url=base_url, timeout=60) as http,
+    ):
+        drive = http.post("/v1/drives", json=drive_body(), headers=keys.headers()).json()["id"]
+        done = tus.upload(http, keys.headers(), drive, "gps", gps, "a.csv")
+        assert done.status_code == 204, done.text
+        done_id = done.request.url.path.rsplit("/", 1)[-1]
+        live = tus.create(http, keys.headers(), drive, "gps", other, "b.csv")
+        live_url = live.headers["Location"]
+        assert tus.patch(http, keys.headers(), live_url, 0, other[:100]).status_code == 204
+        live_id = live_url.rsplit("/", 1)[-1]
+        # What a kill after the completion's commit leaves: its partial and lock files.
+        done_files = partial_paths(root, done_id)
+        for path in done_files:
+            path.write_bytes(gps)
+        stray_files = partial_paths(root, uuid.uuid4().hex)  # no row at all
+        for path in stray_files:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(b"x")
+        not_ours = root / "ab" / "notes.txt"
+        not_ours.parent.mkdir(parents=True, exist_ok=True)
+        not_ours.write_text("kept")
+        young_orphan = partial_paths(root, uuid.uuid4().hex)[0]
+        young_orphan.parent.mkdir(parents=True, exist_ok=True)
+        young_orphan.write_bytes(b"y")
+        an_hour_ago = time.time() - 3600
+        for path in [*done_files, *stray_files, *partial_paths(root, live_id)]:
+            os.utime(path, (an_hour_ago, an_hour_ago))
+
+        assert expire_and_sweep_overdue_only(settings) == 0  # nothing was overdue
+        assert not any(p.exists() for p in [*done_files, *stray_files])
+        assert partial_paths(root, live_id)[0].stat().st_size == 100  # live bytes kept
+        assert not_ours.read_text() == "kept"
+        assert young_orphan.exists()  # may be a creation whose row is not committed yet
+
+        # The live upload still resumes and completes.
+        assert tus.patch(http, keys.headers(), live_url, 100, other[100:]).status_code == 204
+        state = http.get(live_url, headers=keys.headers()).json()["state"]
+        assert state == "complete"
+    factory = make_sessionmaker(make_engine(settings.resolved_database_url))
+    assert sweep_orphan_partials(factory, root, grace_s=0) == 1
+    factory.kw["bind"].dispose()
+    assert not young_orphan.exists()
+
+
+def expire_and_sweep_overdue_only(settings: Settings) -> int:
+    factory = make_sessionmaker(make_engine(settings.resolved_database_url))
+    swept = sweep_expired_uploads(factory, settings.resolved_upload_dir)
+    factory.kw["bind"].dispose()
+    return swept
