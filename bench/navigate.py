@@ -13,10 +13,14 @@ skips what is already scored.
 Methods: pilotnet7, hecker7, ours_nomap, ours_multimodal and ours_true_location are trained;
 ours is the ours_true_location net tested on crops centred on a localizer's estimates (the
 "predicted location" setting: trained on the labels' poses, run on what the car would have at
-drive time), when a trained ours2 localizer is found under var/ (or given by --localizer):
+drive time), once bench/localize.py's ours2 run is finished (or one given by --localizer):
 its per-frame output is decoded and projected + smoothed on the map (the localizer's ours3) for
 every test frame. Without one, ours is the true-location row and the JSON says so.
 constant_velocity is "constant speed, straight ahead" from the labelled current speed.
+
+The budget is wall time, so on a shared machine a method trained while the load was high gets
+fewer steps: each row records the steps it reached. One torch thread by default (two OpenMP
+threads spin against each other and the rest of the load on 2 shared cores).
 """
 
 from __future__ import annotations
@@ -122,19 +126,16 @@ def _train(name: str, args: argparse.Namespace) -> Path:
     return run
 
 
-def find_localizer(var_dir: Path) -> Path | None:
-    """The newest trained ours2 localizer run under var_dir (config.json + checkpoint.pt)."""
-    found = []
-    for cfg in var_dir.rglob(CONFIG):
-        try:
-            data = json.loads(cfg.read_text())
-        except (OSError, ValueError):
-            continue
-        options = data.get("task_options", {}) if isinstance(data, dict) else {}
-        is_ours2 = data.get("task") == "localizer" and options.get("method") == "ours2"
-        if is_ours2 and (cfg.parent / CHECKPOINT).is_file():
-            found.append(cfg.parent)
-    return max(found, key=lambda p: (p / CHECKPOINT).stat().st_mtime) if found else None
+def find_localizer(root: Path) -> Path | None:
+    """bench/localize.py's ours2 run once it is finished (its row is in the results, so the
+    checkpoint is the final one, not one mid-training), else None."""
+    results, run = root / "bench/results/localize.json", root / "var/localize/ours2"
+    try:
+        rows = json.loads(results.read_text()).get("methods", {})
+    except (OSError, ValueError):
+        return None
+    done = "ours2" in rows and (run / CHECKPOINT).is_file() and (run / CONFIG).is_file()
+    return run if done else None
 
 
 def write_localizer_estimates(
@@ -250,7 +251,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "bench/results/navigate.json")
     ap.add_argument("--budget-min", type=float, default=8.0, help="training minutes per method")
     ap.add_argument("--max-steps", type=int, default=1_000_000)
-    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", type=int, default=3)
@@ -289,11 +290,11 @@ def main(argv: list[str] | None = None) -> None:
             cv = evaluate_constant_velocity(args.manifest, out, args.test_stride)
         results["constant_velocity"] = {**_row(cv), "_metrics": cv, "_eval": out}
     if "ours" in wanted:
-        localizer = args.localizer or find_localizer(ROOT / "var")
+        localizer = args.localizer or find_localizer(ROOT)
         run = args.work / "ours_true_location"
         if localizer is None:
             notes.append(
-                "ours: no trained ours2 localizer under var/ (bench/localize's outputs), so "
+                "ours: no finished ours2 localizer (bench/localize.py's var/localize/ours2), so "
                 "'ours' is the true-location net on true-location crops (= ours_true_location)"
             )
             results["ours"] = dict(results["ours_true_location"])

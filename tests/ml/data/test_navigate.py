@@ -81,7 +81,7 @@ def _drive(tmp_path: Path, frames_dir: Path) -> DriveRecord:
         future[i, :, 0] = c * ahead[:, 0] + s * ahead[:, 1]
         future[i, :, 1] = -s * ahead[:, 0] + c * ahead[:, 1]
     arrays["future_xy_m"], arrays["future_valid"] = future, valid
-    np.savez(labels_path, **arrays)  # type: ignore[arg-type]
+    np.savez(labels_path, **arrays)
     return DriveRecord("d1", frames_dir, labels_path, 1, "train", "key")
 
 
