@@ -132,6 +132,24 @@ class GlobalHead(nn.Module):
         return out
 
 
+class StandardizeInput(nn.Module):
+    """Each image's channels to zero mean and unit std over its pixels: (N, 3, H, W) -> same.
+
+    The global light of a frame (day, dusk, night: the test drives' hours differ from the
+    training drives') then reaches the net only through the image's structure; no
+    parameters, so the budgets do not change.
+    """
+
+    def __init__(self, eps: float = 1e-3) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mean = x.mean(dim=(2, 3), keepdim=True)
+        std = x.std(dim=(2, 3), keepdim=True)
+        return (x - mean) / (std + self.eps)
+
+
 def pooled_descriptor(feats: torch.Tensor, grid: tuple[int, int] = (4, 2)) -> torch.Tensor:
     """(N, C, h, w) features -> (N, C * gw * gh) L2-normalised descriptor.
 

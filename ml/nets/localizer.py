@@ -26,7 +26,14 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ml.nets.blocks import ENCODER_STRIDE, Encoder, GlobalHead, UpBlock, pooled_descriptor
+from ml.nets.blocks import (
+    ENCODER_STRIDE,
+    Encoder,
+    GlobalHead,
+    StandardizeInput,
+    UpBlock,
+    pooled_descriptor,
+)
 
 # Output layout: named slices of the channel axis.
 DOT = slice(0, 1)
@@ -45,6 +52,7 @@ class LocalizerConfig:
     bottleneck: int = 512
     seed_ch: int = 64  # channels of the coarse map the FC layer paints
     decoder_ch: tuple[int, ...] = (32, 16, 8)
+    standardize: bool = False  # per-image input standardisation (blocks.StandardizeInput)
 
     def __post_init__(self) -> None:
         if self.out_maps not in (1, 2):
@@ -68,6 +76,7 @@ class Localizer(nn.Module):
     def __init__(self, config: LocalizerConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config or LocalizerConfig()
+        self.norm: nn.Module = StandardizeInput() if cfg.standardize else nn.Identity()
         self.encoder = Encoder(cfg.width, cfg.depth)
         feat_px = self.encoder.feature_size_px(cfg.in_size_px)
         self.head = GlobalHead(self.encoder.out_channels, feat_px, cfg.reduce_ch, cfg.bottleneck)
@@ -82,13 +91,14 @@ class Localizer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         sw, sh = self.config.seed_size_px
-        coarse = self.seed(self.head(self.encoder(x))).view(-1, self.config.seed_ch, sh, sw)
+        feats = self.encoder(self.norm(x))
+        coarse = self.seed(self.head(feats)).view(-1, self.config.seed_ch, sh, sw)
         out: torch.Tensor = self.final_up(self.out(self.decoder(coarse)))
         return out
 
     def descriptor(self, x: torch.Tensor) -> torch.Tensor:
         """(N, D) L2-normalised global descriptor from the encoder (the retrieval baseline)."""
-        return pooled_descriptor(self.encoder(x))
+        return pooled_descriptor(self.encoder(self.norm(x)))
 
 
 assert ENCODER_STRIDE == 2**UP_STEPS  # the seed map is the encoder's stride below the output

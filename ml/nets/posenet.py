@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ml.nets.blocks import Encoder, GlobalHead
+from ml.nets.blocks import Encoder, GlobalHead, StandardizeInput
 
 XY = slice(0, 2)
 HEADING = slice(2, 4)  # (cos, sin) of heading_rad, not normalised by the net
@@ -40,6 +40,7 @@ class PoseNetConfig:
     dropout: float = 0.3
     learn_weights: bool = False  # True: PoseNet 2017
     beta: float = 1.0  # the 2015 loss's orientation weight (normalised position units)
+    standardize: bool = False  # per-image input standardisation (blocks.StandardizeInput)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.dropout < 1.0:
@@ -71,6 +72,7 @@ class PoseNet(nn.Module):
     def __init__(self, config: PoseNetConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config or PoseNetConfig()
+        self.norm: nn.Module = StandardizeInput() if cfg.standardize else nn.Identity()
         self.encoder = Encoder(cfg.width, cfg.depth)
         feat_px = self.encoder.feature_size_px(cfg.in_size_px)
         self.head = GlobalHead(self.encoder.out_channels, feat_px, cfg.reduce_ch, cfg.hidden)
@@ -82,7 +84,7 @@ class PoseNet(nn.Module):
         self.log_var = nn.Parameter(torch.tensor(LOG_VAR_INIT), requires_grad=cfg.learn_weights)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out: torch.Tensor = self.out(self.fc(self.head(self.encoder(x))))
+        out: torch.Tensor = self.out(self.fc(self.head(self.encoder(self.norm(x)))))
         return out
 
     def loss(

@@ -110,6 +110,7 @@ class LocalizerTask:
     dice_weight: float = 1.0
     occlusion_prob: float = 0.5
     jitter: float = 0.5  # photometric jitter strength, every method (ml.augment); 0: off
+    standardize: bool = True  # per-image input standardisation, every method (nets.blocks)
     saliency_from: str = ""  # checkpoint dir of a seg run; "" -> a short pre-training
     saliency_steps: int = 100
     saliency_images: int = 256
@@ -136,6 +137,7 @@ class LocalizerTask:
             "task_options.saliency_steps: an integer >= 0",
         )
         _check(_is_int(self.data_seed), "task_options.data_seed: an integer")
+        _check(isinstance(self.standardize, bool), "task_options.standardize: true or false")
         for name in ("dot_radius_px", "margin_m", "dice_weight", "occlusion_prob", "jitter"):
             value = getattr(self, name)
             _check(
@@ -187,6 +189,7 @@ class LocalizerTask:
             out_size_px=self.out_size_px,
             out_maps=out_maps or self.out_maps,
             width=self.width,
+            standardize=self.standardize,
         )
 
     def posenet_config(self) -> PoseNetConfig:
@@ -195,6 +198,7 @@ class LocalizerTask:
             width=self.posenet_width,
             hidden=self.posenet_hidden,
             learn_weights=self.method == "posenet17",
+            standardize=self.standardize,
         )
 
     # ---------------------------------------------------------------- data
