@@ -26,6 +26,8 @@ KNOTS_TO_MPS = 1852.0 / 3600.0
 MIN_T_S = datetime(1980, 1, 1, tzinfo=UTC).timestamp()
 MAX_T_S = datetime(2100, 1, 1, tzinfo=UTC).timestamp()
 NAN = float("nan")
+# ml.geo.LocalFrame's limit for its origin; a track's fixes must all be within it.
+MAX_ABS_LAT_DEG = 85.0
 
 FIX_FORMATS = "Upload GPX, NMEA 0183 (RMC/GGA), GPSLogger CSV, CSV with time,lat,lon or GeoJSON."
 
@@ -131,6 +133,7 @@ def finalize(rows: Rows, source_format: str) -> Track:
         raise GpsError("too_few_points", "the file contains no GPS points", FIX_FORMATS)
     arrays = {name: np.asarray(values, dtype=np.float64) for name, values in rows.cols.items()}
     check_coordinates(arrays["lat_deg"], arrays["lon_deg"], rows.where)
+    check_drivable_latitude(arrays["lat_deg"], rows.where)
     check_time_range(arrays["t_s"], rows.where)
     keep = _not_repeated(arrays["t_s"], arrays["lat_deg"], arrays["lon_deg"])
     arrays = {name: arr[keep] for name, arr in arrays.items()}
@@ -163,6 +166,22 @@ def check_coordinates(lat_deg: np.ndarray, lon_deg: np.ndarray, where: Sequence[
         "coordinates_out_of_range",
         f"{where[i]}: lat={float(lat_deg[i])!r}, lon={float(lon_deg[i])!r} is outside "
         "lat -90..90 / lon -180..180",
+        "Check that latitude and longitude are decimal degrees (WGS84) and not swapped.",
+    )
+
+
+def check_drivable_latitude(lat_deg: np.ndarray, where: Sequence[str]) -> None:
+    """Refuse fixes past MAX_ABS_LAT_DEG: valid WGS84, but ml.geo.LocalFrame (transverse
+    Mercator) refuses such an origin, so the drive's annotate job would fail on every attempt
+    (issue 19: a track at 89.9999 deg passed the upload and crashed the job)."""
+    bad = np.abs(lat_deg) > MAX_ABS_LAT_DEG
+    if not bad.any():
+        return
+    i = int(np.argmax(bad))
+    raise GpsError(
+        "coordinates_out_of_range",
+        f"{where[i]}: lat={float(lat_deg[i])!r} is beyond +-{MAX_ABS_LAT_DEG:g} deg, where "
+        "navloc's local metric frame does not reach (no road drive is there)",
         "Check that latitude and longitude are decimal degrees (WGS84) and not swapped.",
     )
 

@@ -257,6 +257,13 @@ def small_corpus(videos: dict[str, bytes]) -> list[Item]:
             csv(f"{t * 1000},60.1,24.9", f"{t * 1000 + 1000},60.1001,24.9"),
         ),
         Item("nul_bytes_gps", "gps", expect((415, "not_a_gps_file")), b"t_s,lat,lon\n\0\0\0"),
+        # Valid WGS84, but past the local metric frame: it used to crash the annotate job.
+        Item(
+            "csv_near_pole",
+            "gps",
+            expect((422, "coordinates_out_of_range")),
+            csv(*(f"{t + i},89.9999,{i * 37 % 360 - 180}" for i in range(30))),
+        ),
     ]
 
 
@@ -286,6 +293,7 @@ SMALL_NAMES = [
     "csv_time_backwards",
     "csv_time_in_ms",
     "nul_bytes_gps",
+    "csv_near_pole",
 ]
 
 
