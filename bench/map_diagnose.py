@@ -23,10 +23,12 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from ml.roadmap.chicago import CHICAGO_CRS, extract_trips, write_truth_csv
-from ml.roadmap.diagnose import diagnose, failure_table
-from ml.roadmap.score import ScoreConfig, ScoreResult, score_map
+from ml.roadmap.diagnose import TRUTH_CLASSES, diagnose, failure_table
+from ml.roadmap.score import ScoreConfig, ScoreResult, densify_traces, score_map
 from ml.roadmap.score_io import MetricFrame, read_graph_file, read_traces
 from ml.roadmap.score_plot import MARK_STYLE, plot_score, score_figure
 
@@ -74,6 +76,32 @@ def worst_window(result: ScoreResult, window_m: float) -> tuple[float, float]:
             best, best_n = np.array(k), n
     corner = best * (window_m / 2)
     return float(corner[0]), float(corner[1])
+
+
+def trips_along(
+    result: ScoreResult, truth_class: npt.NDArray[np.int64], kind: str, traces: list[FloatArray]
+) -> list[tuple[float, int]]:
+    """(length m, trips) per piece of one truth class: how often the traces drive a road the
+    map lacks, as the median over its samples of the trips passing within 20 m."""
+    gt = result.truth_samples
+    idx = np.flatnonzero(truth_class == TRUTH_CLASSES.index(kind))
+    if len(idx) == 0:
+        return []
+    pts, trip = [], []
+    for k, tr in enumerate(traces):
+        dense, _ = densify_traces([tr], 5.0, 500.0)
+        pts.append(dense)
+        trip.append(np.full(len(dense), k))
+    tree = cKDTree(np.concatenate(pts))
+    trip_of = np.concatenate(trip)
+    n, label = connected_components(gt.links[idx][:, idx], directed=False)
+    near = tree.query_ball_point(gt.xy_m[idx], 20.0)
+    trips_near = np.array([len(set(trip_of[k].tolist())) for k in near], dtype=np.float64)
+    out = []
+    for c in range(n):
+        members = label == c
+        out.append((float(members.sum()) * 5.0, int(np.median(trips_near[members]))))
+    return out
 
 
 def save_window(
@@ -140,6 +168,20 @@ def main() -> int:
     diag = diagnose(result, config.step_m, config.geo_match_m)
     print()
     print(failure_table(diag))
+    print()
+    print("truth pieces the map lacks, by the trips that drive them (km, pieces):")
+    evidence: dict[str, dict[str, list[float]]] = {}
+    for kind in ("missed", "stops_short"):
+        pieces = trips_along(result, diag.truth_class, kind, traces)
+        bands = {"0 trips": (0, 0), "1-2 trips": (1, 2), "3-9 trips": (3, 9)}
+        bands[">=10 trips"] = (10, 10**9)
+        row: dict[str, list[float]] = {}
+        for name, (lo, hi) in bands.items():
+            sel = [m for m, n in pieces if lo <= n <= hi]
+            row[name] = [sum(sel), len(sel)]
+        evidence[kind] = row
+        cells = ", ".join(f"{k}: {v[0] / 1000:.2f} km ({v[1]})" for k, v in row.items())
+        print(f"  {kind}: {cells}")
     marks = {k: diag.junction_xy_m[k] for k in MARK_STYLE}
     whole = plot_score(result, out / "score.png", traces, title=a.name, marks=marks)
     x0, y0 = worst_window(result, WINDOW_M)
@@ -162,6 +204,7 @@ def main() -> int:
             for p in diag.pieces
         },
         "junctions": diag.junctions,
+        "lacking_by_trips": evidence,
         "short_dead_ends": diag.short_dead_ends,
         "worst_window_m": [x0, y0, WINDOW_M],
     }

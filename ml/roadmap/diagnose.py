@@ -23,11 +23,13 @@ map samples (what costs precision)
   truth's direction, lines beyond its ends, lines far from it).
 
 Neighbouring samples of one class are one piece; pieces are counted by length. Junctions are
-checked apart: at each truth junction (degree >= 3) a probe ``probe_m`` out along each branch;
-a branch is covered when the map passes its probe within the match distance, and the junction
-is ``broken`` when two covered branches are not joined through the map within
-``join_slack`` x their distance through the truth junction (+ ``junction_m``), ``unmapped``
-when fewer than two branches are covered, ``branch_missing`` when some are, and ``ok`` else.
+checked apart: truth junctions (degree >= 3) within ``junction_m`` of each other are one (a
+divided road's crossing is several OSM junctions); a probe ``probe_m`` out along each branch
+leaving it; a branch is covered when the map passes its probe within the match distance, and
+the junction is ``broken`` when two covered branches are not joined through the map within
+``join_slack`` x their distance through the truth (+ the cluster's span), ``unmapped`` when
+no branch is covered, ``branch_missing`` when some are not, and ``ok`` else. Junctions with
+fewer than two branches of ``probe_m / 2`` or more are not judged.
 Map dead ends with no truth dead end within ``junction_m`` are roads stopping short too.
 """
 
@@ -39,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 import shapely
+from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
@@ -224,9 +227,23 @@ def _truth_junctions(gt: GraphSamples) -> IntArray:
     return np.flatnonzero((gt.chain < 0) & (deg >= 3)).astype(np.int64)
 
 
-def _branch_probes(gt: GraphSamples, j: int, probe_m: float) -> list[tuple[int, float]]:
-    """(sample, distance from j) out along each branch at j, the one nearest probe_m."""
-    dist = dijkstra(gt.links, directed=False, indices=j, limit=probe_m + 5.0)
+def _junction_clusters(gt: GraphSamples, junction_m: float) -> list[IntArray]:
+    """Truth junctions (degree >= 3) within junction_m of each other, as one: a divided road's
+    crossing is 2-8 OSM junctions a few metres apart, and one junction to a driver."""
+    js = _truth_junctions(gt)
+    if len(js) == 0:
+        return []
+    pairs = cKDTree(gt.xy_m[js]).query_pairs(junction_m, output_type="ndarray")
+    link = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(js), len(js)))
+    n, label = connected_components(link, directed=False)
+    return [js[label == c] for c in range(n)]
+
+
+def _branch_probes(gt: GraphSamples, members: IntArray, probe_m: float) -> list[tuple[int, float]]:
+    """(sample, distance from the cluster) out along each branch leaving a junction cluster:
+    per chain, the sample nearest probe_m from the nearest member."""
+    dist = dijkstra(gt.links, directed=False, indices=members, limit=probe_m + 5.0)
+    dist = np.atleast_2d(dist).min(axis=0)
     near = np.flatnonzero(np.isfinite(dist) & (gt.chain >= 0))
     probes: dict[int, tuple[int, float]] = {}
     for s in near.tolist():
@@ -234,44 +251,52 @@ def _branch_probes(gt: GraphSamples, j: int, probe_m: float) -> list[tuple[int, 
         best = probes.get(c)
         if best is None or abs(dist[s] - probe_m) < abs(best[1] - probe_m):
             probes[c] = (s, float(dist[s]))
-    # A chain that reaches j only through another branch is not one of j's branches.
-    return [p for p in probes.values() if p[1] >= 0.5 * probe_m and _leaves(gt, j, p[0])]
+    # Chains inside the cluster stay near it; a chain reached through another branch is not
+    # one of the cluster's branches.
+    return [p for p in probes.values() if p[1] >= 0.5 * probe_m and _leaves(gt, members, p[0])]
 
 
-def _leaves(gt: GraphSamples, j: int, s: int) -> bool:
-    """Whether sample s's chain touches junction j (one of its samples links to j)."""
-    row = gt.links.indices[gt.links.indptr[j] : gt.links.indptr[j + 1]]
-    return bool(np.any(gt.chain[row] == gt.chain[s]))
+def _leaves(gt: GraphSamples, members: IntArray, s: int) -> bool:
+    """Whether sample s's chain touches one of the junctions (one of its samples links to it)."""
+    rows = [gt.links.indices[gt.links.indptr[j] : gt.links.indptr[j + 1]] for j in members]
+    return bool(np.any(gt.chain[np.concatenate(rows)] == gt.chain[s]))
 
 
 def _junction_classes(
     result: ScoreResult, config: DiagnoseConfig, match_m: float
 ) -> tuple[dict[str, int], dict[str, FloatArray]]:
+    """Class of each truth junction cluster (module docstring), and where they are."""
     gt, mp = result.truth_samples, result.map_samples
     tree = mp.tree if len(mp.xy_m) else None
     counts = dict.fromkeys(JUNCTION_CLASSES, 0)
     where: dict[str, list[FloatArray]] = {k: [] for k in JUNCTION_CLASSES}
-    for j in _truth_junctions(gt).tolist():
-        probes = _branch_probes(gt, j, config.probe_m)
+    for members in _junction_clusters(gt, config.junction_m):
+        probes = _branch_probes(gt, members, config.probe_m)
+        if len(probes) < 2:
+            continue  # a junction of short stubs only: nothing to join
         covered: list[tuple[int, float]] = []
         if tree is not None:
             for s, d_s in probes:
                 d, m = tree.query(gt.xy_m[s])
                 if d <= match_m:
                     covered.append((int(m), d_s))
-        if len(covered) < 2:
+        if not covered:
             kind = "unmapped"
+        elif len(covered) == 1:
+            kind = "branch_missing"
         else:
             kind = "ok" if len(covered) == len(probes) else "branch_missing"
             starts = np.array([m for m, _ in covered])
-            budget = config.join_slack * 2 * config.probe_m + config.junction_m
+            # across a cluster: its own size (<= junction_m per link) on top of the branches
+            span_m = config.junction_m * len(members)
+            budget = config.join_slack * 2 * (config.probe_m + 5.0) + span_m
             dist = dijkstra(mp.links, directed=False, indices=starts, limit=budget)
             through = np.array([d for _, d in covered])
-            allowed = config.join_slack * (through[:, None] + through[None, :]) + config.junction_m
-            if np.any(dist[:, starts] > allowed):
+            allowed = config.join_slack * (through[:, None] + through[None, :]) + span_m
+            if np.any(np.atleast_2d(dist)[:, starts] > allowed):
                 kind = "broken"
         counts[kind] += 1
-        where[kind].append(gt.xy_m[j])
+        where[kind].append(gt.xy_m[members].mean(axis=0))
     xy = {k: np.array(v).reshape(-1, 2) for k, v in where.items()}
     return counts, xy
 
@@ -357,8 +382,9 @@ def failure_table(diag: Diagnosis) -> str:
     total = sum(j.values())
     lines.append("")
     lines.append(
-        f"truth junctions (degree >= 3): {total}; ok {j['ok']}, broken (covered branches not "
-        f"joined) {j['broken']}, a branch missing {j['branch_missing']}, unmapped "
-        f"{j['unmapped']}; map dead ends where the truth goes on: {diag.short_dead_ends}"
+        f"truth junctions (degree >= 3, within {diag.config.junction_m:g} m as one): {total}; "
+        f"ok {j['ok']}, broken (covered branches not joined) {j['broken']}, "
+        f"a branch missing {j['branch_missing']}, unmapped {j['unmapped']}; "
+        f"map dead ends where the truth goes on: {diag.short_dead_ends}"
     )
     return "\n".join(lines)
