@@ -348,6 +348,16 @@ def _send(http: httpx.Client, request: Request, key: str | None) -> httpx.Respon
     )
 
 
+def _code_fits(code: str, status: int, caller: Caller) -> bool:
+    """The refusal is the one the table means: the key's, the role's, or the object's."""
+    if status == 401:
+        return code == ("missing_api_key" if caller is Caller.no_key else "invalid_api_key")
+    if status == 403:
+        return code == "forbidden_role"
+    # The object's own "not found" (drive_not_found, ...), not a path no route matches.
+    return status == 404 and code.endswith("_not_found") and code != "not_found"
+
+
 def _declared_success(method: str, path: str) -> set[int]:
     responses = DOCUMENT["paths"][path][method.lower()]["responses"]
     return {int(s) for s in responses if s.isdigit() and 200 <= int(s) < 300}
@@ -374,7 +384,9 @@ def test_every_caller_gets_what_the_table_says(world: World, method: str, path: 
         if want >= 400:
             assert resp.headers["content-type"].startswith(PROBLEM_CT), (label, resp.headers)
             if method != "HEAD":
-                assert resp.json()["status"] == want, (label, resp.text)
+                body = resp.json()
+                assert body["status"] == want, (label, resp.text)
+                assert _code_fits(body["code"], want, caller), (label, resp.text)
     assert not wrong, f"{method} {path}:\n" + "\n".join(wrong)
 
 
