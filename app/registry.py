@@ -134,8 +134,10 @@ def _worse(model: ModelVersion, current: ModelVersion) -> tuple[bool, str]:
     """(refuse?, why) for promoting `model` over the active `current` without force."""
     found = headline(model)
     metric = HEADLINE[model.kind]
-    if found is None or found.candidate is None:
+    if found is None:
         return True, f"model {model.id} has no evaluation yet (its evaluate job has not finished)"
+    if found.candidate is None:
+        return True, f"model {model.id} answered no frame of the held-out drives ({metric} null)"
     if found.active_model_id != current.id:
         return True, (
             f"model {model.id} was evaluated beside {found.active_model_id or 'no model'}, "
