@@ -358,6 +358,11 @@ def _code_fits(code: str, status: int, caller: Caller) -> bool:
     return status == 404 and code.endswith("_not_found") and code != "not_found"
 
 
+def _declared_media(method: str, path: str, status: int) -> set[str]:
+    response = DOCUMENT["paths"][path][method.lower()]["responses"][str(status)]
+    return set(response.get("content", {}))
+
+
 def _declared_success(method: str, path: str) -> set[int]:
     responses = DOCUMENT["paths"][path][method.lower()]["responses"]
     return {int(s) for s in responses if s.isdigit() and 200 <= int(s) < 300}
@@ -381,6 +386,9 @@ def test_every_caller_gets_what_the_table_says(world: World, method: str, path: 
         if resp.status_code != want:
             wrong.append(f"{label}: got {resp.status_code}, table says {want}: {resp.text[:300]}")
             continue
+        if want < 300 and resp.content:
+            media = resp.headers["content-type"].split(";")[0].strip()
+            assert media in _declared_media(method, path, want), (label, media)
         if want >= 400:
             assert resp.headers["content-type"].startswith(PROBLEM_CT), (label, resp.headers)
             if method != "HEAD":
