@@ -16,8 +16,8 @@ from app.jobkinds import annotate_drive_spec
 from app.jobs import JobQueue
 from app.models import Blob, Drive, DriveFile, DriveState, FileKind, Upload, UploadState
 from app.storage import Storage, blob_key
-from ml.gps import GpsError, sniff_gps_format, track_from_mp4
-from ml.gps.sandbox import ParseLimits, parse_gps_file
+from ml.gps import GpsError, sniff_gps_format
+from ml.gps.sandbox import ParseLimits, gpmf_track_file, parse_gps_file
 from ml.track import Track, write_track_csv
 from ml.video import VideoError, VideoLimits, probe_video, sniff_video_container
 
@@ -101,11 +101,11 @@ def _check_gps(path: Path, head: bytes, settings: Settings) -> tuple[str, Track]
     return GPS_MEDIA_TYPES[fmt], track
 
 
-def _embedded_track(path: Path) -> Track | None:
+def _embedded_track(path: Path, settings: Settings) -> Track | None:
     """A GoPro video's own GPS; its telemetry comes from the client like any file (issue 19:
     a corrupt GPMF track was a 500)."""
     try:
-        return track_from_mp4(path)
+        return gpmf_track_file(path, gps_limits(settings))
     except GpsError as exc:
         raise _content_problem(
             exc.code,
@@ -192,7 +192,7 @@ def finalize_upload(
     if upload.kind == FileKind.video.value:
         media_type, info = _check_video(data_path, head, settings)
         if drive.track_sha256 is None or drive.track_source == "gpmf":
-            track = _embedded_track(data_path)
+            track = _embedded_track(data_path, settings)
         if track is not None:
             info["embedded_gps"] = gps_summary(track)
     else:

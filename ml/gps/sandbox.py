@@ -7,7 +7,8 @@ garbage +305 MiB (issue 19). Like the video probe (ml.video), the parse therefor
 ``python -m ml.gps.sandbox`` under RLIMIT_AS and a wall-clock timeout; the parent only reads
 one JSON line and the track the child wrote in the storage CSV format (ml.track), so the
 server's memory stays flat whatever it is sent. A file too big or too slow for the limits is
-refused as ``too_complex``.
+refused as ``too_complex``. A GoPro video's embedded GPS (GPMF) is read the same way, so
+FFmpeg never demuxes an upload in the server's process.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from ml.gps.base import GpsError
 from ml.track import Track, TrackCsvError, read_track_csv, write_track_csv
 
 _STDERR_TAIL_CHARS = 400
+GPMF = "gpmf"  # the source_format of a GoPro video's own GPS
 _FIX_TOO_COMPLEX = (
     "Upload one drive per file: the phone's own GPX, NMEA or CSV log of that drive, not a "
     "merged or padded file."
@@ -45,6 +47,20 @@ class ParseLimits:
 
 def parse_gps_file(path: str | os.PathLike[str], fmt: str, limits: ParseLimits) -> Track:
     """parse_gps(bytes of `path`, fmt) in a child process. Raises GpsError."""
+    track = _run_child(path, fmt, limits)
+    if track is None:  # only the gpmf reader finds nothing
+        raise AssertionError("parse_gps returned no track")
+    return track
+
+
+def gpmf_track_file(path: str | os.PathLike[str], limits: ParseLimits) -> Track | None:
+    """track_from_mp4(path) in a child process: FFmpeg demuxes the upload's telemetry there,
+    never in the caller's process (as ml.video's probe does for the frames). Raises GpsError;
+    None when the video carries no GPMF GPS."""
+    return _run_child(path, GPMF, limits)
+
+
+def _run_child(path: str | os.PathLike[str], fmt: str, limits: ParseLimits) -> Track | None:
     source = Path(path).resolve(strict=True)
     with tempfile.TemporaryDirectory(prefix="gps-parse-") as tmp:
         out = Path(tmp) / "track.csv"
@@ -77,10 +93,11 @@ def parse_gps_file(path: str | os.PathLike[str], fmt: str, limits: ParseLimits) 
         except subprocess.TimeoutExpired:
             raise GpsError(
                 "too_complex",
-                f"parsing the GPS file took longer than {limits.timeout_s:g} s",
+                f"parsing the GPS data took longer than {limits.timeout_s:g} s",
                 _FIX_TOO_COMPLEX,
             ) from None
-        _raise_for_reply(completed)
+        if _raise_for_reply(completed) == 0:
+            return None
         try:
             return read_track_csv(out.read_bytes(), fmt)
         except (OSError, TrackCsvError) as exc:
@@ -91,14 +108,15 @@ def parse_gps_file(path: str | os.PathLike[str], fmt: str, limits: ParseLimits) 
             ) from exc
 
 
-def _raise_for_reply(completed: subprocess.CompletedProcess[bytes]) -> None:
+def _raise_for_reply(completed: subprocess.CompletedProcess[bytes]) -> int:
+    """The number of points the child wrote, or the GpsError it reported (or its crash)."""
     lines = completed.stdout.decode("utf-8", "replace").strip().splitlines()
     try:
         reply = json.loads(lines[-1])
     except (IndexError, ValueError):
         reply = None
     if isinstance(reply, dict) and reply.get("ok") is True:
-        return
+        return int(reply["points"])
     if isinstance(reply, dict) and {"code", "detail", "fix"} <= set(reply):
         raise GpsError(str(reply["code"]), str(reply["detail"]), str(reply["fix"]))
     code = completed.returncode
@@ -125,12 +143,19 @@ def _child_main(argv: list[str]) -> int:
     cap = limits.max_memory_mb * 1024 * 1024
     resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
-    from ml.gps.factory import parse_gps  # after the cap: the readers' imports count too
+    # Imported after the cap: the readers' imports (numpy, PyAV) count towards it too.
+    from ml.gps.factory import parse_gps
+    from ml.gps.gpmf import track_from_mp4
 
     try:
-        track = parse_gps(Path(args.path).read_bytes(), args.format)
-        Path(args.out).write_bytes(write_track_csv(track))
-        reply: dict[str, object] = {"ok": True, "points": len(track)}
+        path = Path(args.path)
+        if args.format == GPMF:
+            track = track_from_mp4(path)
+        else:
+            track = parse_gps(path.read_bytes(), args.format)
+        if track is not None:
+            Path(args.out).write_bytes(write_track_csv(track))
+        reply: dict[str, object] = {"ok": True, "points": 0 if track is None else len(track)}
     except GpsError as exc:
         reply = {"ok": False, "code": exc.code, "detail": exc.detail, "fix": exc.fix}
     except (MemoryError, RecursionError):

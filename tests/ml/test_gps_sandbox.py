@@ -5,8 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ml.gps import GpsError, parse_gps
-from ml.gps.sandbox import ParseLimits, parse_gps_file
+from ml.gps import GpsError, parse_gps, track_from_mp4
+from ml.gps.sandbox import ParseLimits, gpmf_track_file, parse_gps_file
+from ml.sim.synthetic_video import write_test_video
 
 T0_S = 1_780_000_000
 
@@ -63,3 +64,18 @@ def test_limits_must_be_positive() -> None:
         ParseLimits(timeout_s=0)
     with pytest.raises(ValueError, match="max_memory_mb"):
         ParseLimits(max_memory_mb=-1)
+
+
+def test_gopro_telemetry_read_in_the_child_equals_the_in_process_read(shared_data: Path) -> None:
+    video = shared_data / "gopro_gpmf_walk" / "gopro_hero7_walk.mp4"
+    child = gpmf_track_file(video, ParseLimits())
+    here = track_from_mp4(video)
+    assert child is not None and here is not None
+    assert child.source_format == "gpmf"
+    np.testing.assert_array_equal(child.t_s, here.t_s)
+    np.testing.assert_allclose(child.lon_deg, here.lon_deg, atol=1e-9)
+
+
+def test_a_video_without_telemetry_has_no_track(tmp_path: Path) -> None:
+    video = write_test_video(tmp_path / "plain.mp4", duration_s=0.5)
+    assert gpmf_track_file(video, ParseLimits()) is None
