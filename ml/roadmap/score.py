@@ -29,6 +29,7 @@ a chain linked by their arc length), which equals the distance along the polylin
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -121,7 +122,9 @@ class RoadGraph:
         xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
         e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
         if not np.isfinite(xy).all():
-            raise ScoreInputError("vertices", "a coordinate is not a finite number", "Fix it.")
+            raise ScoreInputError(
+                "vertices", "a coordinate is not a finite number", "Write finite coordinates."
+            )
         n = len(xy)
         if n and snap_m > 0:
             pairs = cKDTree(xy).query_pairs(snap_m, output_type="ndarray")
@@ -243,7 +246,7 @@ class GraphSamples:
     links: csr_matrix
     length_m: float
 
-    @property
+    @functools.cached_property
     def tree(self) -> cKDTree:
         return cKDTree(self.xy_m)
 

@@ -32,12 +32,13 @@ CONFIG = ScoreConfig()
 
 # mapeval's figures on score_town (GEO one-to-one and TOPO pooled P / R / F1), made with
 #   cd ../shared/tools/mapeval && python evaluate.py --gt tv.txt te.txt --cand mv.txt me.txt \
-#       [--traces trips] --json r.json
+#       --topo-seeds 300 [--traces trips] --json r.json
 # on the files score_town.write_csv / write_traces write (truth_lines, flawed_map_lines(0),
-# traces(0)); used where ../shared is not there.
+# traces(0)); used where ../shared is not there. 300 seeds: a third of the test's time.
+AGREE_CONFIG = ScoreConfig(topo_seeds=300)
 REFERENCE = {
-    "all": {"geo": (0.9052, 0.9632, 0.9333), "topo": (0.9997, 0.8458, 0.9163)},
-    "driven": {"geo": (0.3564, 1.0, 0.5255), "topo": (0.6219, 0.9997, 0.7668)},
+    "all": {"geo": (0.9052, 0.9632, 0.9333), "topo": (0.9997, 0.8434, 0.9149)},
+    "driven": {"geo": (0.3564, 1.0, 0.5255), "topo": (0.6281, 0.9997, 0.7715)},
 }
 
 
@@ -148,7 +149,7 @@ def _ours(paths: dict[str, Path], driven: bool) -> dict[str, tuple[float, float,
     truth = frame.graph(read_mapconstruction(paths["tv"], paths["te"], "truth"), CONFIG.snap_m)
     cand = frame.graph(read_mapconstruction(paths["mv"], paths["me"], "map"), CONFIG.snap_m)
     traces = read_traces(paths["trips"], frame) if driven else None
-    s = score_map(truth, cand, CONFIG, traces).score
+    s = score_map(truth, cand, AGREE_CONFIG, traces).score
     g, t = s.geo, s.topo.pooled
     return {"geo": (g.precision, g.recall, g.f1), "topo": (t.precision, t.recall, t.f1)}
 
@@ -157,6 +158,7 @@ def _mapeval(paths: dict[str, Path], driven: bool, tmp_path: Path) -> dict[str, 
     out = tmp_path / "r.json"
     cmd = [sys.executable, "evaluate.py", "--gt", str(paths["tv"]), str(paths["te"])]
     cmd += ["--cand", str(paths["mv"]), str(paths["me"]), "--json", str(out)]
+    cmd += ["--topo-seeds", str(AGREE_CONFIG.topo_seeds)]
     cmd += ["--traces", str(paths["trips"])] if driven else []
     subprocess.run(cmd, cwd=MAPEVAL, check=True, capture_output=True, timeout=300)
     r = json.loads(out.read_text())
