@@ -230,3 +230,36 @@ def test_config_validates_itself() -> None:
         ScoreConfig(cover_frac=1.5)
     with pytest.raises(ValueError, match="snap_m"):
         ScoreConfig(snap_m=10.0)
+
+
+def test_geojson_in_a_named_crs_and_multilines_read_as_lines(tmp_path: Path) -> None:
+    lines = town.truth_lines()
+    doc = {
+        "type": "FeatureCollection",
+        "crs": {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::32616"}},
+        "features": [
+            {
+                "type": "Feature",
+                "properties": {},
+                "geometry": {
+                    "type": "MultiLineString",
+                    "coordinates": [line.tolist() for line in lines[:12]],
+                },
+            },
+            *(
+                {"type": "Feature", "properties": {}, "geometry": {"type": "LineString",
+                 "coordinates": line.tolist()}}
+                for line in lines[12:]
+            ),
+            {"type": "Feature", "properties": {}, "geometry": {"type": "Point",
+             "coordinates": [446000.0, 4634000.0]}},
+        ],
+    }  # fmt: skip
+    path = tmp_path / "utm.geojson"
+    path.write_text(json.dumps(doc))
+    g = read_graph_file([path], "truth")
+    assert g.crs == "EPSG:32616"
+    assert len(g.lines) == 24  # the point is not a road
+    frame = MetricFrame(None, [g])  # its own projected CRS: scored in it, as given
+    assert frame.crs == "EPSG:32616"
+    assert frame.graph(g, CONFIG.snap_m).length_m == pytest.approx(TRUTH_M)
