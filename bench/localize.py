@@ -167,6 +167,7 @@ def _score(method: str, run: Path, args: argparse.Namespace, results: dict[str, 
         retrieval=method == "seg",
         retrieval_stride=args.retrieval_stride,
         seed=0,
+        device=args.device,
     )
     train_s = float(torch.load(run / CHECKPOINT, weights_only=True)["train_s"])
     for name, rep in report["rows"].items():  # type: ignore[union-attr]

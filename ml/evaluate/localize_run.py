@@ -230,11 +230,13 @@ def evaluate_localizer(
     retrieval_stride: int = 5,
     filter_config: FilterConfig | None = None,
     seed: int = 0,
+    device: str = "cpu",
 ) -> dict[str, object]:
     """Score the checkpoint on the manifest's test drives (module docstring).
 
     frame_stride: every k-th test frame (Ours3 / Ours4 see the drive at that rate too);
-    retrieval_stride: every k-th training frame goes into the retrieval index.
+    retrieval_stride: every k-th training frame goes into the retrieval index; device: where
+    the net runs ("cpu" or "cuda"; decoding, smoothing and the filter run on the CPU).
     -> {"method", "checkpoint", "truth", "frame_stride", "rows": {name: {"infer_ms",
     "pooled", "drives", "subsets"}}} (also written to out_dir/report.json).
     """
@@ -244,7 +246,7 @@ def evaluate_localizer(
         Path(out_dir),
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    model, task, grid = load_localizer(checkpoint_dir)
+    model, task, grid = load_localizer(checkpoint_dir, torch.device(device))
     records = [r for r in read_manifest(manifest_path) if r.split == "test"]
     if not records:
         raise ValueError(f"{manifest_path}: no test drives")
