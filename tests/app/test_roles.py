@@ -36,9 +36,9 @@ from ml.drive_annotation import REPORT
 from ml.geo import LocalFrame
 from tests import tus_helpers as tus
 from tests.app import test_models
-from tests.app.test_areas import BOUNDS, CORNERS, LANE_M, ORIGIN, _build, _near, upload_drives
+from tests.app.test_areas import BOUNDS, CORNERS, LANE_M, ORIGIN, _near, upload_drives
 from tests.conftest import FleetKeys, drive_body, new_fleet
-from tests.jobs_helpers import fast_settings, make_worker
+from tests.jobs_helpers import fast_settings, make_worker, wait_for
 
 PROBLEM_CT = "application/problem+json"
 TUS = {"Tus-Resumable": TUS_VERSION}
@@ -264,6 +264,23 @@ RECIPES: dict[tuple[str, str], Recipe] = {
 }
 
 
+# This test is about access, not recovery: a lease long enough that a busy machine's late
+# heartbeat never hands the map build to a second attempt (test_jobs_chaos.py tests that).
+LEASE_S = 120.0
+
+
+def _build_map(http: httpx.Client, own: FleetKeys, area_id: str) -> dict[str, Any]:
+    resp = http.post(f"/v1/areas/{area_id}/maps", headers=own.headers("admin"))
+    assert resp.status_code == 202, resp.text
+    url = f"/v1/jobs/{resp.json()['id']}"
+
+    def finished() -> dict[str, Any] | None:
+        job: dict[str, Any] = http.get(url, headers=own.headers("admin")).json()
+        return job if job["status"] in ("succeeded", "failed", "dead") else None
+
+    return wait_for(finished, 600, 0.5, "the map build")
+
+
 def _revoked_admin_key(http: httpx.Client, own: FleetKeys) -> str:
     made = http.post("/v1/keys", json={"role": "admin"}, headers=own.headers("admin"))
     assert made.status_code == 201, made.text
@@ -276,10 +293,16 @@ def _revoked_admin_key(http: httpx.Client, own: FleetKeys) -> str:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory: pytest.TempPathFactory, database_factory) -> Iterator[World]:  # type: ignore[no-untyped-def]
     tmp: Path = tmp_path_factory.mktemp("roles")
-    settings = fast_settings(tmp / "var", database_factory())
+    settings = fast_settings(tmp / "var", database_factory(), job_lease_s=LEASE_S)
     migrate(settings)
     own, other = new_fleet(settings), new_fleet(settings)
-    worker = make_worker("roles", settings.data_dir, settings.resolved_database_url, tmp)
+    worker = make_worker(
+        "roles",
+        settings.data_dir,
+        settings.resolved_database_url,
+        tmp,
+        extra_env={"NAVLOC_JOB_LEASE_S": str(LEASE_S)},
+    )
     with (
         serve_in_thread(create_app(settings)) as url,
         httpx.Client(base_url=url, timeout=60) as http,
@@ -292,7 +315,7 @@ def world(tmp_path_factory: pytest.TempPathFactory, database_factory) -> Iterato
         drive_ids = upload_drives(http, own, settings)
         worker.start().wait_ready()
         try:
-            job = _build(http, own, area_id)
+            job = _build_map(http, own, area_id)
         finally:
             # From here on no job runs, so the jobs the calls queue stay queued.
             worker.stop()
