@@ -20,8 +20,11 @@ from app.config import Settings
 from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers
 from app.jobs import JobQueue, make_celery
-from app.routes import areas, drives, health, jobs, keys, models, uploads
+from app.routes import areas, drives, health, jobs, keys, localize, models, navigate, uploads
 from app.runtime import MapCache
+from app.runtime.models import ModelCache
+from app.runtime.service import Runtime
+from app.runtime.sessions import session_store
 from app.storage import storage_from_settings
 from app.sweep import sweep_expired_uploads
 from app.tus import TUS_EXPOSED_HEADERS, TusHeadersMiddleware
@@ -86,6 +89,11 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.storage = storage_from_settings(settings)
     app.state.jobs = JobQueue(settings, app.state.sessionmaker, make_celery(settings))
     app.state.maps = MapCache(app.state.storage)
+    app.state.runtime = Runtime(
+        app.state.maps,
+        ModelCache(app.state.storage, settings.data_dir / "models", settings.inference_backend),
+        session_store(settings.cache_url),
+    )
     sweeper = asyncio.create_task(_sweep_forever(app, settings.sweep_interval_s))
     _freeze_imports()
     try:
@@ -116,7 +124,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_headers=["*"],
             expose_headers=TUS_EXPOSED_HEADERS,
         )
-    for module in (health, keys, drives, uploads, jobs, areas, models):
+    for module in (health, keys, drives, uploads, jobs, areas, models, localize, navigate):
         app.include_router(module.router)
     install_problem_openapi(app, iter_api_routes(app.routes))
     return app

@@ -451,3 +451,64 @@ class PromoteIn(BaseModel):
 
     force: bool = Field(False, description="Promote even when worse than the active model.")
     reason: str = Field("", max_length=500, description="Logged with the promotion.")
+
+
+class PositionRead(BaseModel):
+    x_m: float = Field(description="East in the area's local metric frame.")
+    y_m: float = Field(description="North in the area's local metric frame.")
+    lat: float
+    lon: float
+
+
+class ServingModelRead(BaseModel):
+    id: str
+    kind: ModelKind
+    config_name: str
+    version: int
+    map_version: int = Field(description="The map version it learned.")
+    stale: bool = Field(description="The area's active map is newer than the one it learned.")
+
+
+class LocalizationRead(BaseModel):
+    localized: bool
+    reason: str | None = Field(
+        None,
+        description="Why there is no position: no_dot_found (the net found none in "
+        "this frame) or off_map (what it found is on no mapped road).",
+    )
+    position: PositionRead | None
+    heading_deg: float | None = Field(description="Direction of travel, clockwise of north.")
+    segment: str | None = Field(description="The map segment the car is on.")
+    dist_along_m: float | None = Field(description="Distance along that segment.")
+    confidence: float = Field(description="[0, 1]: how sure the net is of this frame's dot.")
+    smoothed: bool = Field(description="Smoothed over the session's recent frames (Ours3).")
+    session: str | None
+    frames_in_session: int
+    t_s: float = Field(description="The frame's time as used (the client's, or the server's).")
+    model: ServingModelRead
+    map_version: int = Field(description="The active map version positions are on.")
+    stale: bool
+
+
+class TrajectoryPointRead(BaseModel):
+    t_s: float = Field(description="Seconds ahead of the frame.")
+    x_m: float = Field(description="Ahead of the car (car frame).")
+    y_m: float = Field(description="Left of the car (car frame).")
+    lat: float
+    lon: float
+
+
+class NavigateRead(BaseModel):
+    localization: LocalizationRead
+    route: RouteRead
+    trajectory: list[TrajectoryPointRead] = Field(description="7 points, one per second.")
+    speed_mps: list[float] = Field(description="Per second, from the trajectory.")
+    steering_deg: list[float] = Field(
+        description="Per second, the step's direction in the car frame, left positive."
+    )
+    past_frames: Literal["request", "session"] = Field(
+        description="Where the 3 past frames came from."
+    )
+    model: ServingModelRead
+    map_version: int
+    stale: bool = Field(description="Either model learned an older map than the active one.")

@@ -5,6 +5,7 @@ graph) is cached by version id for the life of the process; only the few most re
 """
 
 import collections
+import functools
 import itertools
 import json
 import threading
@@ -38,6 +39,14 @@ class LoadedMap:
     frame: LocalFrame
     projector: MapProjector
     graph: nx.DiGraph
+
+    @functools.cached_property
+    def smoothing_projector(self) -> MapProjector:
+        """Ours3's projector (its heading limit and cut-off), built on first use; ml.infer
+        is imported here, not at the top, so the routes that import this never load torch."""
+        from ml.infer import smoothing_projector
+
+        return smoothing_projector(self.road_map)
 
 
 class MapCache:

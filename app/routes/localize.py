@@ -1,0 +1,60 @@
+"""POST /v1/localize: where is the car, from one camera frame (issue 17, driver role)."""
+
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, Request, UploadFile
+
+from app.deps import DriverAuth, SessionDep
+from app.runtime.service import Runtime, decode_image, localize, serving
+from app.runtime.sessions import session_key
+from app.schemas import LocalizationRead
+
+router = APIRouter(tags=["guidance"])
+
+SESSION_PATTERN = r"^[A-Za-z0-9_.:-]{1,100}$"
+FrameFile = Annotated[
+    UploadFile, File(description="The camera frame, JPEG or PNG, at most 4096 px a side.")
+]
+AreaField = Annotated[str, Form(description="The area the car drives in.")]
+SessionField = Annotated[
+    str | None,
+    Form(
+        alias="session",
+        pattern=SESSION_PATTERN,
+        description="Any id the phone keeps for one drive: estimates are then smoothed over "
+        "its recent frames (Ours3), and /v1/navigate finds its past frames there.",
+    ),
+]
+TimeField = Annotated[
+    float | None,
+    Form(
+        allow_inf_nan=False,
+        description="The frame's time in seconds on the phone's clock (any origin, "
+        "increasing); default: the server's clock at arrival.",
+    ),
+]
+
+
+def runtime_of(request: Request) -> Runtime:
+    runtime: Runtime = request.app.state.runtime
+    return runtime
+
+
+@router.post("/v1/localize", response_model=LocalizationRead, summary="Localize a frame")
+def localize_frame(
+    request: Request,
+    principal: DriverAuth,
+    session: SessionDep,
+    frame: FrameFile,
+    area_id: AreaField,
+    session_id: SessionField = None,
+    t_s: TimeField = None,
+) -> LocalizationRead:
+    """The car's position on the area's active map (local frame and lat/lon), heading, the
+    segment and distance along it, from the active localizer; or `localized: false` and
+    why. A plain `def`: FastAPI runs it, and the net, in its thread pool."""
+    image = decode_image(frame.file.read(), "frame")
+    runtime = runtime_of(request)
+    found = serving(session, runtime, principal.fleet_id, area_id, "localizer")
+    key = session_key(principal.fleet_id, found.area.id, session_id) if session_id else None
+    return localize(found, runtime, image, key, session_id, t_s).read
