@@ -158,8 +158,12 @@ def declare_problem_responses(routes: Iterable[APIRoute]) -> None:
             shared.append(422)
         if route.body_field is not None:
             shared.append(400)  # a body that is not even JSON (FastAPI's "error parsing the body")
-        for status in shared:
-            route.responses.setdefault(status, problem_response_doc(status))
+        # A copy: routes may share one `responses` dict (a module constant), and each gets
+        # only its own shared problems.
+        route.responses = {
+            **{status: problem_response_doc(status) for status in shared},
+            **route.responses,
+        }
 
 
 def install_problem_openapi(app: FastAPI, routes: Iterable[APIRoute]) -> None:

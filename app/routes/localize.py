@@ -5,6 +5,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Request, UploadFile
 
 from app.deps import DriverAuth, SessionDep
+from app.errors import problems
 from app.runtime.service import Runtime, decode_image, localize, serving
 from app.runtime.sessions import session_key
 from app.schemas import LocalizationRead
@@ -40,7 +41,17 @@ def runtime_of(request: Request) -> Runtime:
     return runtime
 
 
-@router.post("/v1/localize", response_model=LocalizationRead, summary="Localize a frame")
+# Besides the shared problems: an area of another fleet or none (404), no active map or model
+# (409), a frame too large (413) or not an image (415).
+FRAME_PROBLEMS = problems(404, 409, 413, 415)
+
+
+@router.post(
+    "/v1/localize",
+    response_model=LocalizationRead,
+    summary="Localize a frame",
+    responses=FRAME_PROBLEMS,
+)
 def localize_frame(
     request: Request,
     principal: DriverAuth,

@@ -7,6 +7,7 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 from app.deps import DriverAuth, SessionDep
 from app.errors import Problem
 from app.routes.localize import (
+    FRAME_PROBLEMS,
     AreaField,
     FrameFile,
     SessionField,
@@ -31,7 +32,12 @@ router = APIRouter(tags=["guidance"])
 PAST_FRAMES = 3
 
 
-@router.post("/v1/navigate", response_model=NavigateRead, summary="Guide to a node")
+@router.post(
+    "/v1/navigate",
+    response_model=NavigateRead,
+    summary="Guide to a node",
+    responses=FRAME_PROBLEMS,
+)
 def navigate(
     request: Request,
     principal: DriverAuth,
