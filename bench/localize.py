@@ -128,17 +128,33 @@ def _train(method: str, args: argparse.Namespace) -> Path:
     return run
 
 
-def _row(block: dict[str, Any], train_s: float, infer_ms: float) -> dict[str, Any]:
+def _row(block: dict[str, Any], train_s: float, infer_ms: float, steps: int) -> dict[str, Any]:
     pooled = block["pooled"]
     row = {k: pooled[k] for k in ROW_KEYS}
     row.update(
         train_s=round(train_s, 1),
+        steps=steps,
         infer_ms=round(infer_ms, 2),
         n_frames=pooled["n_frames"],
         pos_p90_m=pooled["pos_p90_m"],
         pos_within_10m=pooled.get("pos_within_10m"),
     )
     return row
+
+
+def _backfill_steps(
+    method: str, names: list[str], args: argparse.Namespace, results: dict[str, Any]
+) -> None:
+    """Rows written before they carried the steps reached get them from the checkpoint (the
+    same wall budget buys fewer steps while other jobs load the CPU: worth seeing)."""
+    path = args.work / method / CHECKPOINT
+    if not path.is_file():
+        return
+    steps = int(torch.load(path, weights_only=True)["step"])
+    for table in ("methods", "occluded"):
+        for name in names:
+            if name in results[table]:
+                results[table][name].setdefault("steps", steps)
 
 
 def _load(path: Path) -> dict[str, Any]:
@@ -169,12 +185,13 @@ def _score(method: str, run: Path, args: argparse.Namespace, results: dict[str, 
         seed=0,
         device=args.device,
     )
-    train_s = float(torch.load(run / CHECKPOINT, weights_only=True)["train_s"])
+    state = torch.load(run / CHECKPOINT, weights_only=True)
+    train_s, steps = float(state["train_s"]), int(state["step"])
     for name, rep in report["rows"].items():  # type: ignore[union-attr]
-        results["methods"][name] = _row(rep, train_s, rep["infer_ms"])
+        results["methods"][name] = _row(rep, train_s, rep["infer_ms"], steps)
         occ = rep["subsets"].get("occluded")
         if occ is not None:
-            results["occluded"][name] = _row(occ, train_s, rep["infer_ms"])
+            results["occluded"][name] = _row(occ, train_s, rep["infer_ms"], steps)
         results["per_drive"][name] = {
             d: {k: m[k] for k in ("n_frames", *ROW_KEYS)} for d, m in rep["drives"].items()
         }
@@ -251,7 +268,7 @@ def _plots(results: dict[str, Any], args: argparse.Namespace) -> None:
 def _table(results: dict[str, Any]) -> None:
     print(
         f"{'method':10s} {'resp':>6s} {'mean_m':>8s} {'med_m':>7s} {'o_resp':>6s} "
-        f"{'o_mean':>7s} {'o_med':>6s} {'train_s':>7s} {'ms':>6s}"
+        f"{'o_mean':>7s} {'o_med':>6s} {'train_s':>7s} {'steps':>6s} {'ms':>6s}"
     )
 
     def f(v: object, w: int, d: int = 2) -> str:
@@ -265,7 +282,7 @@ def _table(results: dict[str, Any]) -> None:
             f"{name:10s} {f(r['response'], 6)} {f(r['pos_mean_m'], 8, 1)} "
             f"{f(r['pos_median_m'], 7, 1)} {f(r['orient_response'], 6)} "
             f"{f(r['orient_mean_deg'], 7, 1)} {f(r['orient_median_deg'], 6, 1)} "
-            f"{f(r['train_s'], 7, 0)} {f(r['infer_ms'], 6, 1)}"
+            f"{f(r['train_s'], 7, 0)} {f(r.get('steps'), 6, 0)} {f(r['infer_ms'], 6, 1)}"
         )
 
 
@@ -312,6 +329,7 @@ def main() -> int:
         key = _run_key(method, args)
         if not args.force and all(results["run_keys"].get(n) == key for n in names):
             _say(f"{method}: in the results for this config, skipped")
+            _backfill_steps(method, names, args, results)
             continue
         run = _train(method, args)
         _score(method, run, args, results)
