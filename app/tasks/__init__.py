@@ -5,6 +5,6 @@ Importing this package registers every handler; only workers import it (routes e
 through `app.jobkinds`).
 """
 
-from app.tasks import annotate, map_build
+from app.tasks import annotate, evaluate, map_build, train
 
-__all__ = ["annotate", "map_build"]
+__all__ = ["annotate", "evaluate", "map_build", "train"]
