@@ -1,11 +1,15 @@
-"""`make demo`: the pipeline so far on the embedded default, as a phone would drive it.
+"""`make demo`: the whole pipeline on the embedded default, as phones and a driver would use it.
 
 Simulates phone drives in the drive world, starts the server (SQLite, local blobs, filesystem
 broker) on a real port with one job worker, bootstraps a fleet and its keys, uploads each
 drive with tus in small chunks, waits for the annotation jobs and prints what the server made
 of each drive beside the world's ground truth (the true video-GPS clock offset). An admin
 area covers the town first, so each annotated drive chains a `map.build`: the demo waits for
-the area's active map, prints it and asks it for a route.
+the area's active map, prints it and asks it for a route. Then it closes the loop
+(app/demo_loop.py): the admin retrains a localizer and a navigator through the API on all
+drives but the last, the worker evaluates them, the admin promotes them, and the last drive,
+which the nets never saw, is driven through /v1/localize and /v1/navigate as a phone would;
+var/demo/report/report.html shows the answers against the truth.
 """
 
 import json
@@ -28,6 +32,7 @@ from rich.console import Console
 from rich.progress import Progress, TaskID
 from rich.table import Table
 
+from app import demo_loop
 from app.auth import create_key, get_or_create_fleet
 from app.client import api, create_drive, get_drive, upload_file
 from app.config import Settings
@@ -40,7 +45,7 @@ from ml.gps import parse_gps
 from ml.sim.world import WorldConfig, simulate_world
 
 CHUNK_BYTES = 256 * 1024  # small on purpose: many PATCHes, as over a mobile link
-DEMO_DRIVES = 3
+DEMO_DRIVES = 4  # three to learn from, the last one held out: the phone that asks for guidance
 DEMO_MINUTES = 3.0  # long enough for a map with a few roads and turns
 DEMO_NODE_RADIUS_M = 15.0  # the junction plus the GPS error (bench/map_world.py)
 
@@ -52,6 +57,7 @@ class DemoDrive:
     started_at: datetime
     files: list[tuple[str, Path]] = field(default_factory=list)
     true_offset_s: float | None = None
+    truth_dir: Path | None = None
 
 
 def _simulated_drives(work: Path, console: Console) -> list[DemoDrive]:
@@ -75,6 +81,7 @@ def _simulated_drives(work: Path, console: Console) -> list[DemoDrive]:
                 started_at=datetime.fromisoformat(meta["started_at"]),
                 files=[("video", folder / meta["video_file"]), ("gps", folder / meta["gps_file"])],
                 true_offset_s=float(truth["true_clock_offset_s"]),
+                truth_dir=work / "truth" / folder.name,
             )
         )
     return drives
@@ -142,6 +149,47 @@ def run_demo(data_dir: Path, console: Console) -> None:
         progress.update(mapping, total=1, completed=1)
         _print_annotations(console, base_url, keys[Role.device], results, data_dir)
         _print_map(console, base_url, keys, area["id"], version, data_dir)
+        _close_the_loop(console, base_url, keys, area["id"], version, results, data_dir)
+
+
+def _close_the_loop(
+    console: Console,
+    base_url: str,
+    keys: dict[Role, str],
+    area_id: str,
+    version: dict[str, Any],
+    results: list[tuple[DemoDrive, dict[str, Any]]],
+    data_dir: Path,
+) -> None:
+    """Retrain through the API on all drives but the last, promote, then drive the last one
+    through /v1/localize and /v1/navigate and write the report (app/demo_loop.py)."""
+    learn = [read["id"] for _, read in results[:-1] if read["state"] == "annotated"]
+    held_out, _ = results[-1]
+    console.print(f"training a localizer and a navigator on {len(learn)} drives (API: /train)")
+    models = demo_loop.train_and_promote(base_url, keys[Role.admin], area_id, learn, console)
+    for model in models:
+        console.print(
+            f"promoted {model['kind']} {model['config_name']} v{model['version']} "
+            f"(map v{model['map_version']}): {model.get('headline') or ''}"
+        )
+    doc = api(
+        base_url,
+        keys[Role.driver],
+        "GET",
+        f"/v1/areas/{area_id}/maps/{version['version']}/map.json",
+    )
+    assert held_out.truth_dir is not None
+    video = next(path for kind, path in held_out.files if kind == "video")
+    truth = demo_loop.Truth.read(held_out.truth_dir / "poses.csv")
+    log = demo_loop.drive_held_out(base_url, keys[Role.driver], area_id, video, truth, doc, console)
+    report, figures = demo_loop.write_report(log, models, data_dir / "report")
+    console.print(
+        f"[bold]held-out drive {held_out.name}[/]: {figures['frames']} frames sent, "
+        f"localized {figures['response']:.0%}, position error mean {figures['pos_mean_m']} m / "
+        f"median {figures['pos_median_m']} m, heading median {figures['heading_median_deg']} deg; "
+        f"{figures['navigate_calls']} /v1/navigate answers, 7 s ADE {figures['ade_m']} m, "
+        f"FDE {figures['fde_m']} m; report {report}"
+    )
 
 
 @contextmanager
