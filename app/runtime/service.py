@@ -192,8 +192,12 @@ def _observations(state: dict[str, Any], t_s: float) -> "list[Observation]":
     from ml.infer import Observation
 
     obs = [Observation(**o) for o in state.get("obs", [])]
-    # A clock that went back is a new drive (an app restart): start the history again.
-    return [o for o in obs if t_s - HISTORY_S <= o.t_s < t_s] if obs and obs[-1].t_s < t_s else []
+    # A clock that went back is a new drive (an app restart): start the history again. The
+    # same time again is the same frame sent again (a retry, or a second request about it):
+    # its new answer replaces the old one.
+    if not obs or obs[-1].t_s > t_s:
+        return []
+    return [o for o in obs if t_s - HISTORY_S <= o.t_s < t_s]
 
 
 def _gray_frames(state: dict[str, Any], t_s: float) -> list[tuple[float, U8Array]]:

@@ -130,9 +130,25 @@ def test_session_smoothing_is_shared_by_two_workers_through_redis(
         httpx.Client(base_url=url_a, timeout=60) as a,
         httpx.Client(base_url=url_b, timeout=60) as b,
     ):
+        model, road_map, _ = _direct(served)
+        projector = infer.smoothing_projector(road_map)
+        # Start where the net places the car on a road (ml.infer on the same frame), then 1 s
+        # apart for 10 s: every frame stays in the session's history (HISTORY_S).
+        start = next(
+            i
+            for i in range(0, len(store) - 50, 5)
+            if infer.smooth_history(
+                [
+                    infer.Observation.of(
+                        0.0, infer.localize_frame(model, np.asarray(store[i][0])).estimate
+                    )
+                ],
+                road_map,
+                projector,
+            ).valid
+        )
         localized = 0
-        # 1 s apart for 10 s: every frame stays in the session's history (HISTORY_S).
-        for k, i in enumerate(range(0, 50, 5)):
+        for k, i in enumerate(range(start, start + 50, 5)):
             png, t_s = frame_png(store, i), float(store[i][2])
             got = post_frame(
                 a if k % 2 == 0 else b, fleet, reg.area_id, png, session=shared, t_s=t_s
