@@ -38,9 +38,9 @@ class Access:
 
     roles: the roles that may call it; empty means public (no key is read at all).
     ok: the status a permitted caller of the owning fleet gets for a well-formed request.
-    names_fleet_object: the request names an object (path id, or a drive in Upload-Metadata)
-        that belongs to one fleet; a permitted key of another fleet gets 404, never 403, so
-        the object's existence does not leak.
+    names_fleet_object: the request names an object (a path id, the drive in Upload-Metadata,
+        the area of a frame) that belongs to one fleet; a permitted key of another fleet gets
+        404, never 403, so the object's existence does not leak.
     """
 
     roles: frozenset[Role]
@@ -108,6 +108,9 @@ ACCESS: dict[tuple[str, str], Access] = {
     ("POST", "/v1/models/{model_id}/promote"): Access(ADMIN, 200, True),
     ("POST", "/v1/models/{model_id}/rollback"): Access(ADMIN, 200, True),
     ("GET", "/v1/models/{model_id}/onnx"): Access(DRIVER, 200, True),
+    # Both name their area in the form: another fleet's area is a 404.
+    ("POST", "/v1/localize"): Access(DRIVER, 200, True),
+    ("POST", "/v1/navigate"): Access(DRIVER, 200, True),
 }
 
 

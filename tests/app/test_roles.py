@@ -10,9 +10,10 @@ The owning fleet's objects are made through the API on a real port: keys (one re
 with GPS uploaded by tus, an area whose map a real worker builds, jobs, models queued for
 training. Two shortcuts, both what a finished job leaves: as in test_areas.py, annotation (it
 needs video) stores each drive's GPS labels as an annotation job's artifacts; as in
-test_models.py, trained model versions are rows written into the database. Operations that
-change or remove what they name (delete, cancel, retry, PATCH, promote, ...) get a fresh
-object of the owning fleet for every call.
+test_models.py, trained model versions are rows written into the database; as in
+test_localize.py, the inference routes serve the small trained world of serving_world.py.
+Operations that change or remove what they name (delete, cancel, retry, PATCH, promote, ...)
+get a fresh object of the owning fleet for every call.
 """
 
 import itertools
@@ -32,11 +33,19 @@ from app.main import create_app
 from app.models import ModelState, Role
 from app.server import serve_in_thread
 from app.tus import OFFSET_CONTENT_TYPE, TUS_VERSION
+from ml.data.frames import FrameStore
 from ml.drive_annotation import REPORT
 from ml.geo import LocalFrame
 from tests import tus_helpers as tus
 from tests.app import test_models
+from tests.app.serving_world import (
+    Served,
+    frame_png,
+    register,
+    served,  # noqa: F401  (the session fixture)
+)
 from tests.app.test_areas import BOUNDS, CORNERS, LANE_M, ORIGIN, _near, upload_drives
+from tests.app.test_navigate import PAST_BACK
 from tests.conftest import FleetKeys, drive_body, new_fleet
 from tests.jobs_helpers import fast_settings, make_worker, wait_for
 
@@ -63,6 +72,8 @@ class Request:
     json: Any = None
     content: bytes | None = None
     params: dict[str, str] | None = None
+    files: list[tuple[str, tuple[str, bytes, str]]] | None = None
+    data: dict[str, str] | None = None
 
 
 @dataclass
@@ -81,6 +92,9 @@ class World:
     node_id: str
     route_from: str
     map_version_id: str
+    served_area_id: str = ""
+    frames: list[tuple[str, tuple[str, bytes, str]]] = field(default_factory=list)
+    destination: str = ""
     model_id: str = ""
     # Model versions written here are numbered apart from those training gives (1, 2, ...).
     _versions: Iterator[int] = field(default_factory=lambda: itertools.count(1000))
@@ -247,6 +261,15 @@ RECIPES: dict[tuple[str, str], Recipe] = {
         f"/v1/areas/{w.area_id}/collection-plan",
         json={"budget_m": 5000, "simulations": 5, "drives": 1},
     ),
+    ("POST", "/v1/localize"): lambda w: Request(
+        "POST", "/v1/localize", files=w.frames[:1], data={"area_id": w.served_area_id}
+    ),
+    ("POST", "/v1/navigate"): lambda w: Request(
+        "POST",
+        "/v1/navigate",
+        files=w.frames,
+        data={"area_id": w.served_area_id, "destination": w.destination},
+    ),
     ("POST", "/v1/areas/{area_id}/train"): lambda w: Request(
         "POST",
         f"/v1/areas/{w.area_id}/train",
@@ -281,6 +304,28 @@ def _build_map(http: httpx.Client, own: FleetKeys, area_id: str) -> dict[str, An
     return wait_for(finished, 600, 0.5, "the map build")
 
 
+def _serve(world: World, served: Served) -> None:  # noqa: F811
+    """The trained world's map and models as an area of the owning fleet, and a frame and
+    destination its models localize and route (not every frame is localized)."""
+    reg = register(world.settings, world.own, served)
+    store = FrameStore(served.seen_frames)
+    world.served_area_id = reg.area_id
+    for i in range(max(PAST_BACK), len(store), 7):
+        frames = [("frame", ("f.png", frame_png(store, i), "image/png"))]
+        frames += [("past", (f"p{b}.png", frame_png(store, i - b), "image/png")) for b in PAST_BACK]
+        for node in served.nodes:
+            resp = world.http.post(
+                "/v1/navigate",
+                files=frames,
+                data={"area_id": reg.area_id, "destination": node},
+                headers=world.own.headers("driver"),
+            )
+            if resp.status_code == 200:
+                world.frames, world.destination = frames, node
+                return
+    raise AssertionError("the served models guided no frame")
+
+
 def _revoked_admin_key(http: httpx.Client, own: FleetKeys) -> str:
     made = http.post("/v1/keys", json={"role": "admin"}, headers=own.headers("admin"))
     assert made.status_code == 201, made.text
@@ -291,7 +336,11 @@ def _revoked_admin_key(http: httpx.Client, own: FleetKeys) -> str:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory: pytest.TempPathFactory, database_factory) -> Iterator[World]:  # type: ignore[no-untyped-def]
+def world(
+    tmp_path_factory: pytest.TempPathFactory,
+    database_factory,  # type: ignore[no-untyped-def]
+    served: Served,  # noqa: F811
+) -> Iterator[World]:
     tmp: Path = tmp_path_factory.mktemp("roles")
     settings = fast_settings(tmp / "var", database_factory(), job_lease_s=LEASE_S)
     migrate(settings)
@@ -345,6 +394,7 @@ def world(tmp_path_factory: pytest.TempPathFactory, database_factory) -> Iterato
             map_version_id=version["id"],
         )
         world.model_id = world.new_model()
+        _serve(world, served)
         yield world
 
 
@@ -368,6 +418,8 @@ def _send(http: httpx.Client, request: Request, key: str | None) -> httpx.Respon
         json=request.json,
         content=request.content,
         params=request.params,
+        files=request.files,
+        data=request.data,
     )
 
 
