@@ -187,8 +187,9 @@ def _close_the_loop(
         f"[bold]held-out drive {held_out.name}[/]: {figures['frames']} frames sent, "
         f"localized {figures['response']:.0%}, position error mean {figures['pos_mean_m']} m / "
         f"median {figures['pos_median_m']} m, heading median {figures['heading_median_deg']} deg; "
-        f"{figures['navigate_calls']} /v1/navigate answers, 7 s ADE {figures['ade_m']} m, "
-        f"FDE {figures['fde_m']} m; report {report}"
+        f"{figures['navigate_calls']} /v1/navigate answers, 7 s ADE {figures['ade_m']} m "
+        f"(in the car frame {figures['ade_car_frame_m']} m), FDE {figures['fde_m']} m; "
+        f"report {report}"
     )
 
 

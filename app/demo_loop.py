@@ -139,6 +139,13 @@ class Truth:
     def at(self, t_s: float) -> tuple[float, float]:
         return float(np.interp(t_s, self.t_s, self.x_m)), float(np.interp(t_s, self.t_s, self.y_m))
 
+    def ego(self, t_s: float, points_m: FloatArray) -> FloatArray:
+        """Local points in the true car frame at t_s (x ahead, y left)."""
+        heading = float(np.interp(t_s, self.t_s, np.unwrap(self.heading_rad)))
+        c, s = math.cos(heading), math.sin(heading)
+        d = points_m - np.array(self.at(t_s))
+        return np.stack((c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]), axis=1)
+
 
 @dataclass
 class DriveLog:
@@ -151,6 +158,9 @@ class DriveLog:
     reasons: dict[str, int] = field(default_factory=dict)
     # Per /v1/navigate call: (t_s, predicted 7 points, true 7 points), local metres.
     trajectories: list[tuple[float, FloatArray, FloatArray]] = field(default_factory=list)
+    # The same in the car frame (x ahead, y left): the navigator's own error, without the
+    # localization's offset that the lat/lon points carry.
+    ego_errors_m: list[float] = field(default_factory=list)
     routes: list[str] = field(default_factory=list)
     latency_ms: list[float] = field(default_factory=list)
 
@@ -269,6 +279,8 @@ def _navigate(
     pred = np.array([_local(truth, p["lat"], p["lon"]) for p in body["trajectory"]])
     true = np.array([truth.at(t_s + p["t_s"]) for p in body["trajectory"]])
     log.trajectories.append((t_s, pred, true))
+    pred_ego = np.array([(p["x_m"], p["y_m"]) for p in body["trajectory"]])
+    log.ego_errors_m.append(float(np.mean(np.linalg.norm(pred_ego - truth.ego(t_s, true), axis=1))))
     route = body["route"]
     steps = ", ".join(
         f"{i['maneuver']} in {i['dist_m']:.0f} m" for i in route.get("instructions", [])
@@ -301,6 +313,7 @@ def summary(log: DriveLog) -> dict[str, Any]:
         "navigate_calls": len(log.trajectories),
         "ade_m": stat(ade, np.mean),
         "fde_m": stat(fde, np.mean),
+        "ade_car_frame_m": stat(log.ego_errors_m, np.mean),
         "localize_p50_ms": stat(log.latency_ms, np.median),
     }
 

@@ -1,45 +1,24 @@
-"""Every route of the app: 401 without a key, 403 for a wrong role, 404 for another fleet."""
+"""API keys: hashed at rest, shown once, revocable; another fleet's objects stay its own.
+
+Every route against every role and fleet is tests/app/test_roles.py, built from the OpenAPI
+document and the access table next to the routes (app/access.py).
+"""
 
 import base64
 import hashlib
-import re
 import uuid
 from typing import Any
 
 import httpx
 import pytest
-from fastapi.routing import APIRoute
 from sqlalchemy import select
 
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker, session_scope
-from app.deps import RequireRole
-from app.main import PUBLIC_ROUTES, create_app, iter_api_routes
-from app.models import ApiKey, Job, Role
+from app.models import ApiKey, Job
 from tests.conftest import FleetKeys, drive_body
 
 TUS = {"Tus-Resumable": "1.0.0"}
-
-
-def _roles(route: APIRoute) -> frozenset[Role] | None:
-    found = []
-    stack = list(route.dependant.dependencies)
-    while stack:
-        dep = stack.pop()
-        if isinstance(dep.call, RequireRole):
-            found.append(dep.call.roles)
-        stack.extend(dep.dependencies)
-    assert len(found) <= 1, f"{route.path} declares its roles more than once"
-    return found[0] if found else None
-
-
-def _routes(settings: Settings) -> list[tuple[str, str, APIRoute]]:
-    app = create_app(settings)
-    return [
-        (method, route.path, route)
-        for route in iter_api_routes(app.routes)
-        for method in sorted(route.methods)
-    ]
 
 
 def _job(settings: Settings, fleet: FleetKeys) -> str:
@@ -89,66 +68,7 @@ def _area_body() -> dict[str, Any]:
     return {"name": f"area-{uuid.uuid4().hex[:8]}", "bounds": bounds}
 
 
-# Valid bodies and queries, so that a caller with the right role meets the fleet check (404)
-# rather than request validation (422).
-BODIES: dict[tuple[str, str], dict[str, Any]] = {
-    ("POST", "/v1/drives"): drive_body(),
-    ("POST", "/v1/keys"): {"role": "device"},
-    ("PUT", "/v1/areas/{area_id}/nodes"): {"nodes": []},
-    ("POST", "/v1/areas/{area_id}/node-proposals/accept"): {"node_ids": None},
-    ("POST", "/v1/areas/{area_id}/collection-plan"): {"budget_m": 1000.0},
-}
-QUERIES: dict[tuple[str, str], dict[str, str]] = {
-    ("GET", "/v1/areas/{area_id}/route"): {"from": "60.17,24.94", "heading": "0", "to": "n1"},
-}
-
-
-def _call(
-    http: httpx.Client, method: str, path: str, params: dict[str, str], key: str | None
-) -> httpx.Response:
-    url = re.sub(r"\{(\w+):\w+\}", r"{\1}", path).format(**params)  # {name:path} -> {name}
-    headers: dict[str, str] = {**TUS, "Upload-Offset": "0"}
-    if key:
-        headers["Authorization"] = f"Bearer {key}"
-    body = _area_body() if (method, path) == ("POST", "/v1/areas") else BODIES.get((method, path))
-    if method == "PATCH":
-        headers["Content-Type"] = "application/offset+octet-stream"
-        return http.request(method, url, headers=headers, content=b"")
-    query = QUERIES.get((method, path))
-    return http.request(method, url, headers=headers, json=body, params=query)
-
-
-def test_every_route_checks_key_role_and_fleet(
-    settings: Settings, http: httpx.Client, fleet: FleetKeys, other_fleet: FleetKeys
-) -> None:
-    params = _objects(http, fleet, settings)
-    walked = 0
-    for method, path, route in _routes(settings):
-        roles = _roles(route)
-        if (method, path) in PUBLIC_ROUTES:
-            assert roles is None, f"{method} {path} is public but declares roles"
-            continue
-        assert roles is not None, f"{method} {path} declares no role"
-        walked += 1
-
-        resp = _call(http, method, path, params, None)
-        assert resp.status_code == 401, (method, path, resp.text)
-        if method != "HEAD":
-            assert resp.headers["content-type"] == "application/problem+json"
-            assert resp.json()["field"] == "Authorization"
-
-        for role in set(Role) - roles:
-            resp = _call(http, method, path, params, getattr(fleet, role.value))
-            assert resp.status_code == 403, (method, path, role, resp.text)
-
-        if route.dependant.path_params:
-            for role in roles:
-                resp = _call(http, method, path, params, getattr(other_fleet, role.value))
-                assert resp.status_code == 404, (method, path, role, resp.text)
-    assert walked >= 10
-
-
-def test_fleet_objects_stay_after_the_walk(
+def test_another_fleet_cannot_see_or_delete_a_drive(
     settings: Settings, http: httpx.Client, fleet: FleetKeys, other_fleet: FleetKeys
 ) -> None:
     params = _objects(http, fleet, settings)
