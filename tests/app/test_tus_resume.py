@@ -6,12 +6,9 @@ client->server byte stream passes one of its seeded cut offsets. After every fai
 makes a new tuspy Uploader from the stored upload URL (tuspy HEADs for the offset) and goes on.
 """
 
-import contextlib
 import gc
 import random
-import socket
 import struct
-import threading
 import time
 from pathlib import Path
 from urllib.parse import urlparse
@@ -30,6 +27,7 @@ from app.storage import blob_key, sha256_file
 from app.tus import partial_paths
 from ml.sim.synthetic_video import write_test_video
 from ml.video import probe_video
+from tests.app.cutproxy import CutProxy
 from tests.conftest import FleetKeys, drive_body
 
 pytestmark = pytest.mark.slow
@@ -45,144 +43,7 @@ MAX_ATTEMPTS = 200  # resume attempts before the test gives up (it needs ~CUTS +
 RSS_GROWTH_LIMIT_BYTES = 128 * MIB  # well under the file's size: nothing buffers the file
 
 
-# --------------------------------------------------------------------------- the cutting proxy
-
-
-class CuttingProxy:
-    """Forwards 127.0.0.1:<port> to `upstream`; resets the connection at each cut offset.
-
-    Offsets count the client->server bytes of all connections together. At a cut the proxy
-    forwards exactly up to the offset, then closes both sockets with SO_LINGER 0 (a TCP RST,
-    no orderly FIN), as a phone losing its network would look to both ends.
-    """
-
-    def __init__(self, upstream: tuple[str, int], cut_offsets: list[int]) -> None:
-        self._upstream = upstream
-        self._pending = sorted(cut_offsets)
-        self._lock = threading.Lock()
-        self.forwarded_bytes = 0
-        self.cuts_done: list[int] = []
-        self._listener = socket.create_server(("127.0.0.1", 0))
-        self._listener.settimeout(0.2)
-        self.port: int = self._listener.getsockname()[1]
-        self._stopping = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self._acceptor = threading.Thread(target=self._accept_loop, name="proxy-accept")
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> "CuttingProxy":
-        self._acceptor.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stopping.set()
-        self._acceptor.join(timeout=10)
-        self._listener.close()
-        for thread in self._threads:
-            thread.join(timeout=10)
-
-    def _accept_loop(self) -> None:
-        while not self._stopping.is_set():
-            try:
-                client, _ = self._listener.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            client.settimeout(None)
-            server = socket.create_connection(self._upstream)
-            pair = _Pair(client, server)
-            for target in (self._client_to_server, self._server_to_client):
-                thread = threading.Thread(target=target, args=(pair,), daemon=True)
-                thread.start()
-                self._threads.append(thread)
-
-    def _client_to_server(self, pair: "_Pair") -> None:
-        while True:
-            try:
-                data = pair.client.recv(256 * 1024)
-            except OSError:
-                pair.abort()
-                return
-            if not data:
-                pair.half_close(pair.server)
-                return
-            cut = False
-            with self._lock:
-                start = self.forwarded_bytes
-                if self._pending and start + len(data) >= self._pending[0]:
-                    cut_at = self._pending.pop(0)
-                    data = data[: cut_at - start]
-                    self.cuts_done.append(cut_at)
-                    cut = True
-                self.forwarded_bytes += len(data)
-            if not pair.send(pair.server, data):
-                return
-            if cut:
-                pair.abort()
-                return
-
-    def _server_to_client(self, pair: "_Pair") -> None:
-        while True:
-            try:
-                data = pair.server.recv(256 * 1024)
-            except OSError:
-                pair.abort()
-                return
-            if not data:
-                pair.half_close(pair.client)
-                return
-            if not pair.send(pair.client, data):
-                return
-
-
-class _Pair:
-    """One proxied connection: the client's socket and ours to the server."""
-
-    def __init__(self, client: socket.socket, server: socket.socket) -> None:
-        self.client = client
-        self.server = server
-        self._lock = threading.Lock()
-        self._half_closed = 0
-        self._closed = False
-
-    def send(self, sock: socket.socket, data: bytes) -> bool:
-        try:
-            sock.sendall(data)
-        except OSError:
-            self.abort()
-            return False
-        return True
-
-    def half_close(self, sock: socket.socket) -> None:
-        """One direction ended in an orderly way: pass the FIN on; close after both did."""
-        with self._lock:
-            if self._closed:
-                return
-            with contextlib.suppress(OSError):
-                sock.shutdown(socket.SHUT_WR)
-            self._half_closed += 1
-            if self._half_closed < 2:
-                return
-            self._closed = True
-        self.client.close()
-        self.server.close()
-
-    def abort(self) -> None:
-        """Reset both connections at once (RST), waking the other direction's recv()."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-        linger = struct.pack("ii", 1, 0)
-        for sock in (self.client, self.server):
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, linger)
-                sock.shutdown(socket.SHUT_RD)  # wakes a recv() blocked in the other thread
-            sock.close()
+# --------------------------------------------------------------------------- the cuts
 
 
 def spread_cut_offsets(seed: int, total_bytes: int, count: int) -> list[int]:
@@ -317,7 +178,7 @@ def test_large_upload_survives_cut_connections(
     cut_offsets = spread_cut_offsets(seed, size, CUTS)
     measured_rss = reset_peak_rss()
     rss_before_kib = _status_kib("VmRSS")
-    with CuttingProxy((upstream.hostname, upstream.port), cut_offsets) as proxy:
+    with CutProxy((upstream.hostname, upstream.port), cut_offsets) as proxy:
         url, failures = upload_with_resume(
             f"{proxy.url}/v1/uploads", fleet.device, video, metadata, checksum=checksum
         )

@@ -9,9 +9,9 @@ import pytest
 from ml.data.frames import FrameStore
 from ml.drive_annotation import FIGURE, LABELS, REPORT, DriveAnnotationConfig, annotate_drive
 from ml.gps import track_from_mp4
+from tests.conftest import SHARED_DATA
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-HERO7 = SHARED / "gopro_gpmf_walk" / "gopro_hero7_walk.mp4"
+HERO7 = SHARED_DATA / "gopro_gpmf_walk" / "gopro_hero7_walk.mp4"
 
 
 @pytest.fixture(scope="module")

@@ -23,9 +23,9 @@ from ml.gps import (
     sniff_gps_format,
     track_from_mp4,
 )
+from tests.conftest import SHARED_DATA
 
 FIXTURES = Path(__file__).resolve().parents[1] / "data" / "gps"
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 
 # Every point of the real files must come through; tolerances are the brief's.
 GOPRO_CASES = [
@@ -35,9 +35,9 @@ GOPRO_CASES = [
 
 
 def _shared(rel: str) -> Path:
-    if not SHARED.is_dir():
-        pytest.skip(f"shared data directory {SHARED} is absent")
-    return SHARED / rel
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"shared data directory {SHARED_DATA} is absent")
+    return SHARED_DATA / rel
 
 
 def _utc_s(iso: str) -> float:

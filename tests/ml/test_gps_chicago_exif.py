@@ -18,12 +18,12 @@ from PIL import Image
 
 from ml.gps import GpsError, parse_gps, sniff_gps_format, track_from_photos
 from ml.roadmap.chicago import read_trips, read_truth_graph, read_xyt, trip_names
+from tests.conftest import SHARED_DATA
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-TRACKS_ZIP = SHARED / "mapconstruction" / "tracks_chicago.zip"
-MAPS_ZIP = SHARED / "mapconstruction" / "maps_chicago.zip"
-PHOTO_1 = SHARED / "gps_traces_misc" / "mapillary_DSC00001_960x540.jpg"
-PHOTO_497 = SHARED / "gps_traces_misc" / "mapillary_DSC00497_960x540.jpg"
+TRACKS_ZIP = SHARED_DATA / "mapconstruction" / "tracks_chicago.zip"
+MAPS_ZIP = SHARED_DATA / "mapconstruction" / "maps_chicago.zip"
+PHOTO_1 = SHARED_DATA / "gps_traces_misc" / "mapillary_DSC00001_960x540.jpg"
+PHOTO_497 = SHARED_DATA / "gps_traces_misc" / "mapillary_DSC00497_960x540.jpg"
 
 # Chicago downtown / Near West Side, where the UIC shuttles run (generous box).
 CHICAGO_LAT = (41.80, 41.95)

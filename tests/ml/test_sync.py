@@ -29,8 +29,8 @@ from ml.sim.synthetic import SyntheticMotion, synthetic_motion, synthetic_track
 from ml.sim.synthetic_video import render_synthetic_video
 from ml.sync import SyncConfig, apply_offset, estimate_offset
 from ml.track import Track
+from tests.conftest import SHARED_DATA
 
-SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 GOPRO_DIR = SHARED_DATA / "gopro_gpmf_walk"
 START_S = 1_700_000_000.0
 # Only the flow is needed here; small RGB keeps the pass quick.

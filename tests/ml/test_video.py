@@ -26,11 +26,11 @@ from ml.video import (
     probe_video,
     sniff_video_container,
 )
+from tests.conftest import SHARED_DATA
 
 if TYPE_CHECKING:
     from _typeshed import ReadableBuffer
 
-SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 GOPRO_DIR = SHARED_DATA / "gopro_gpmf_walk"
 
 
