@@ -158,11 +158,10 @@ def test_gopro_walk_end_to_end(tmp_path: Path, name: str) -> None:
 
     With the video start taken from the telemetry packets' GPSU the true offset is ~0 (to
     the camera's GPS latency). Walking is hard: ~1.5 m/s, small turns, a bobbing camera, and
-    ~10 s give ~10 fixes at 1 Hz spacing. Measured (flagged both times, never applied):
-    hero7: no turns in the video (< 2 deg/s), speed alone r = 0.08; MAX: 'too little
-    overlap' (< 12 fixes). With min_pairs=8: hero7 +2.95 s from speed alone (r = 0.85, no
-    error bar), MAX -0.56 +- 1.9 s (ambiguous). The test pins that it runs end to end and
-    that nothing wrong is applied.
+    ~10 s give ~10 fixes at 1 Hz spacing, below the speed a car's motion signal needs: both
+    walks are flagged "no motion signal" (no turns, no speed changes above the walking
+    threshold) and nothing is applied. The test pins exactly that, so a sync that starts
+    to apply an offset to a walk, or fails another way, shows.
     """
     video = GOPRO_DIR / f"{name}.mp4"
     track = track_from_mp4(video)
@@ -174,11 +173,9 @@ def test_gopro_walk_end_to_end(tmp_path: Path, name: str) -> None:
     assert stats.frames_sampled == pytest.approx(stats.frames_decoded / 3, abs=2)
     assert store[len(store) - 1][0].shape == (180, 320, 3)
     result = estimate_offset(store.motion(), track, SyncConfig(min_speed_mps=1.0))  # walking
-    print(name, result)
-    if result.confident:
-        assert abs(result.offset_s) < 0.5, result
-    else:
-        assert result.reason and result.applied_offset_s == 0.0
+    assert not result.confident, result
+    assert result.reason.startswith("no motion signal"), result
+    assert (result.applied_offset_s, result.pairs) == (0.0, 0)
 
 
 def test_baselines_never_span_a_dropout() -> None:
