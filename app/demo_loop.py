@@ -37,7 +37,7 @@ DRIVE_S = 60.0  # how much of the held-out drive the phone sends
 NAVIGATE_EVERY_S = 3.0
 PAST_OFFSETS_S = (0.7, 1.3, 2.0)  # newest first: ml.frames.FramesConfig's default, as trained
 JPEG_QUALITY = 90
-STEPS = 300  # per net: a few minutes on 2 cores
+STEPS = 600  # per net: about 2 minutes each on 2 cores
 TRAIN_TIMEOUT_S = 900.0
 
 
