@@ -17,8 +17,8 @@ import numpy.typing as npt
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
-from ml.evaluate.plots import _save  # one PNG writer for every figure of ml.evaluate
 from ml.roadmap.map import RoadMap
+from ml.roadmap.plots import save_png  # one PNG writer for every figure
 from ml.trajectory import TRAJ_STEP_S, TRAJ_STEPS
 
 FloatArray = npt.NDArray[np.float64]
@@ -51,7 +51,7 @@ def plot_mae_vs_horizon(
     ax_steer.legend(loc="upper left", fontsize="small")
     fig.suptitle(title or f"MAE against horizon ({subset} test frames)")
     fig.tight_layout()
-    return _save(fig, out_path)
+    return save_png(fig, out_path)
 
 
 def plot_direction_accuracy(
@@ -71,7 +71,7 @@ def plot_direction_accuracy(
     ax.legend(loc="lower left", fontsize="small")
     ax.set_title(title or "direction accuracy at intersections")
     fig.tight_layout()
-    return _save(fig, out_path)
+    return save_png(fig, out_path)
 
 
 def plot_trajectories(
@@ -107,7 +107,7 @@ def plot_trajectories(
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    return _save(fig, out_path)
+    return save_png(fig, out_path)
 
 
 def pick_examples(

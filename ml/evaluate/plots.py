@@ -7,8 +7,6 @@ version (as ml.roadmap.plots).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -19,25 +17,9 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
 from ml.roadmap.map import RoadMap
+from ml.roadmap.plots import save_png
 
 FloatArray = npt.NDArray[np.float64]
-
-DPI = 110
-
-
-def _save(fig: Figure, out_path: Path) -> Path:
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", dir=out_path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=DPI, metadata={"Software": None})
-        os.replace(tmp, out_path)
-        out_path.chmod(0o644)  # mkstemp makes it 0600; a figure is for others to read
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out_path
 
 
 def error_cdf(errors: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -88,7 +70,7 @@ def plot_error_cdfs(
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, out_path)
+    return save_png(fig, out_path)
 
 
 def _segments_lines(road_map: RoadMap) -> list[FloatArray]:
@@ -130,4 +112,4 @@ def plot_topdown(
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    return _save(fig, out_path)
+    return save_png(fig, out_path)

@@ -36,7 +36,8 @@ DPI = 110
 TRACE_STYLE = {"color": "0.55", "linewidth": 0.5, "alpha": 0.35}
 
 
-def _save(fig: Figure, out_path: Path) -> Path:
+def save_png(fig: Figure, out_path: Path) -> Path:
+    """Write the figure as a PNG atomically (temp name, then rename), readable by others."""
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", dir=out_path.parent)
@@ -144,7 +145,7 @@ def plot_map_over_traces(
     out_path: Path,
     title: str | None = None,
 ) -> Path:
-    return _save(map_over_traces_figure(road_map, traces, title), out_path)
+    return save_png(map_over_traces_figure(road_map, traces, title), out_path)
 
 
 def map_over_traces_png(
@@ -210,7 +211,7 @@ def plot_join_closeup(
         f"node {node_id}: {len(segs)} segments; largest join gap {gap_max * 100:.1f} cm",
         fontsize=9,
     )
-    return _save(fig, out_path)
+    return save_png(fig, out_path)
 
 
 def crop_poses(route: Route, n: int) -> FloatArray:
@@ -278,4 +279,4 @@ def plot_route_crops(
         cax.set_title(f"{i + 1}: {size_px} m, heading up", fontsize=7)
         cax.set_xticks([])
         cax.set_yticks([])
-    return _save(fig, out_path)
+    return save_png(fig, out_path)

@@ -16,7 +16,7 @@ import numpy.typing as npt
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
-from ml.roadmap.plots import _save
+from ml.roadmap.plots import save_png
 from ml.roadmap.score import ScoreResult
 
 FloatArray = npt.NDArray[np.float64]
@@ -77,4 +77,4 @@ def plot_score(
     marks: Mapping[str, FloatArray] | None = None,
 ) -> Path:
     """Write the score figure as a PNG; returns its path."""
-    return _save(score_figure(result, traces_xy_m, title, marks), out_path)
+    return save_png(score_figure(result, traces_xy_m, title, marks), out_path)
