@@ -17,7 +17,9 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
     text,
+    true,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import Mapped, mapped_column, relationship
@@ -100,6 +102,9 @@ class Fleet(Base):
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     name: Mapped[str] = mapped_column(String(100), unique=True)
+    # Faces and number plates are blurred before any training frame is stored (issue 19 #6);
+    # an admin may turn it off for the fleet, which the audit log records.
+    blur_frames: Mapped[bool] = mapped_column(Boolean, default=True, server_default=true())
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
@@ -387,6 +392,10 @@ class MapVersion(Base):
     # name -> {storage_key, sha256, size_bytes, media_type}
     files: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     drive_ids: Mapped[list[str]] = mapped_column(JSON, default=list)
+    # Set when a drive it was built from is deleted (issue 19 #7): the version stays (models
+    # name it) but its roads may rest on data that is gone; the next build drops the drive.
+    needs_rebuild: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    rebuild_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     activated_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
@@ -435,6 +444,10 @@ class ModelVersion(Base):
     train_job_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     eval_job_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     drive_ids: Mapped[list[str]] = mapped_column(JSON, default=list)
+    # The drive_ids since deleted (issue 19 #7): the weights still carry what they learned.
+    trained_on_deleted_drives: Mapped[list[str]] = mapped_column(
+        JSON, default=list, server_default=text("'[]'")
+    )
     # drive id -> {"split": train|test, "labels_sha256": ..., "labels_source": gps|map}
     annotation_versions: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     # name (checkpoint, onnx, config, metrics) -> {storage_key, sha256, size_bytes, media_type}
@@ -450,3 +463,25 @@ class ModelVersion(Base):
     promoted_by: Mapped[str | None] = mapped_column(String(32), nullable=True)
     promoted_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
+
+
+class AuditEntry(Base):
+    """One admin action of a fleet: who (key and role), what (action on a target), when.
+
+    Written in the transaction of the action it records (app/audit.py), so an action that
+    fails leaves no entry. actor_key_id is a plain id, not a foreign key: the entry must
+    outlive whatever it names.
+    """
+
+    __tablename__ = "audit_log"
+    __table_args__ = (Index("ix_audit_log_fleet_created", "fleet_id", "created_at", "id"),)
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    fleet_id: Mapped[str] = mapped_column(ForeignKey("fleets.id", ondelete="CASCADE"))
+    actor_key_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    actor_role: Mapped[str] = mapped_column(String(16))
+    action: Mapped[str] = mapped_column(String(64))  # e.g. key.create, drive.delete
+    target_type: Mapped[str] = mapped_column(String(32))  # e.g. key, drive, model, fleet
+    target_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    detail: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
