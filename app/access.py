@@ -113,6 +113,11 @@ ACCESS: dict[tuple[str, str], Access] = {
     ("POST", "/v1/navigate"): Access(DRIVER, 200, True),
 }
 
+# WebSocket routes (absent from the OpenAPI document, so not in ACCESS): path -> the roles
+# that may open them. app/routes/stream.py enforces it; tests/app/test_stream.py checks it
+# (another fleet's area closes the socket with area_not_found, as ACCESS's 404).
+STREAMS: dict[str, frozenset[Role]] = {"/v1/stream": DRIVER}
+
 
 def expected_status(access: Access, caller: Caller, role: Role | None) -> int:
     """The status the policy promises `caller` (with a key of `role`, if it has a key)."""
