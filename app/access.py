@@ -9,7 +9,8 @@ RequireRole dependencies: it is what those must implement.
 
 declare_problem_responses() makes the OpenAPI document honest about the problems every route
 shares (issue 19): 401 and 403 where a key is needed, 404 where the path names something, 422
-where anything is validated, 400 where a JSON body may not parse, all as problem+json.
+where anything is validated, 400 where a JSON body may not parse, 429 (with Retry-After)
+where a per-key rate limit applies (app.ratelimit), all as problem+json.
 """
 
 import enum
@@ -24,6 +25,7 @@ from fastapi.routing import APIRoute
 from app.deps import RequireRole
 from app.errors import PROBLEM_SCHEMA, ProblemRead, problem_response_doc
 from app.models import Role
+from app.ratelimit import RATE_LIMIT_DEPENDENCIES, RATE_LIMITED_RESPONSE
 
 DEVICE = frozenset({Role.device, Role.admin})
 DRIVER = frozenset({Role.driver, Role.admin})
@@ -143,6 +145,12 @@ def _needs_key(route: APIRoute) -> bool:
     return any(isinstance(d.call, RequireRole) for d in _dependants(route.dependant))
 
 
+def _rate_limited(route: APIRoute) -> bool:
+    # By identity: a dependency's callable may be an unhashable instance.
+    calls = [d.call for d in _dependants(route.dependant)]
+    return any(call is limit for call in calls for limit in RATE_LIMIT_DEPENDENCIES)
+
+
 def _validates_input(route: APIRoute) -> bool:
     """Mirrors FastAPI's own rule for adding a 422 (any parameter or body, hidden or not)."""
     return any(
@@ -168,8 +176,12 @@ def declare_problem_responses(routes: Iterable[APIRoute]) -> None:
             shared.append(400)  # a body that is not even JSON (FastAPI's "error parsing the body")
         # A copy: routes may share one `responses` dict (a module constant), and each gets
         # only its own shared problems.
+        limited: dict[int | str, dict[str, Any]] = (
+            {429: RATE_LIMITED_RESPONSE} if _rate_limited(route) else {}
+        )
         route.responses = {
             **{status: problem_response_doc(status) for status in shared},
+            **limited,
             **route.responses,
         }
 

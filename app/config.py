@@ -98,12 +98,44 @@ class Settings(BaseSettings):
     inference_backend: str = Field(
         "torch", description="How the API runs models: torch, or onnx (onnxruntime)."
     )
+    # Per-key rate limits (app/ratelimit.py), in Redis when cache_url is set. Generous: a phone
+    # streaming 10 frames/s, or uploading 256 KiB chunks at 100 Mbit/s, is never refused.
+    rate_upload_per_min: float = Field(
+        3000.0,
+        description="Upload requests (POST /v1/drives, tus POST/PATCH) one key may make per "
+        "minute, sustained; 0 turns the limit off.",
+    )
+    rate_upload_burst: int = Field(
+        500, description="Upload requests one key may make at once before the sustained rate."
+    )
+    rate_infer_per_s: float = Field(
+        20.0,
+        description="Inference requests (/v1/localize, /v1/navigate, stream frames) one key "
+        "may make per second, sustained; 0 turns the limit off.",
+    )
+    rate_infer_burst: int = Field(
+        40, description="Inference requests one key may make at once before the sustained rate."
+    )
 
     @field_validator("tus_max_size_bytes", "upload_expiry_s")
     @classmethod
     def _positive(cls, value: int) -> int:
         if value <= 0:
             raise ValueError("must be > 0")
+        return value
+
+    @field_validator("rate_upload_per_min", "rate_infer_per_s")
+    @classmethod
+    def _rate(cls, value: float) -> float:
+        if value < 0:
+            raise ValueError("must be >= 0 (0: no limit)")
+        return value
+
+    @field_validator("rate_upload_burst", "rate_infer_burst")
+    @classmethod
+    def _burst(cls, value: int) -> int:
+        if value < 1:
+            raise ValueError("must be >= 1")
         return value
 
     @field_validator("inference_backend")

@@ -43,8 +43,19 @@ def database_factory(tmp_path_factory: pytest.TempPathFactory) -> Iterator[objec
         drop_pg_database(server_url, name)
 
 
+# Tests send requests as fast as loopback allows, several from one key: the per-key rate
+# limits are raised so only tests/app/test_rate_limits.py (which sets its own) meets them.
+TEST_RATE_LIMITS: dict[str, object] = {
+    "rate_upload_per_min": 1e9,
+    "rate_upload_burst": 10**9,
+    "rate_infer_per_s": 1e9,
+    "rate_infer_burst": 10**9,
+}
+
+
 def make_settings(data_dir: Path, database_url: str, **overrides: object) -> Settings:
-    return Settings(data_dir=data_dir, database_url=database_url, storage_url="", **overrides)  # type: ignore[arg-type]
+    values = {**TEST_RATE_LIMITS, **overrides}
+    return Settings(data_dir=data_dir, database_url=database_url, storage_url="", **values)  # type: ignore[arg-type]
 
 
 @pytest.fixture(scope="session")

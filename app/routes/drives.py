@@ -21,12 +21,19 @@ from app.drives import (
 )
 from app.errors import Problem, problems
 from app.models import Drive, DriveState
+from app.ratelimit import UploadRateLimit
 from app.schemas import DriveAnnotationRead, DriveCreate, DrivePage, DriveRead
 
 router = APIRouter(prefix="/v1/drives", tags=["drives"])
 
 
-@router.post("", status_code=201, response_model=DriveRead, summary="Create a drive")
+@router.post(
+    "",
+    status_code=201,
+    response_model=DriveRead,
+    summary="Create a drive",
+    dependencies=[UploadRateLimit],
+)
 def create_drive(body: DriveCreate, principal: DeviceAuth, session: SessionDep) -> DriveRead:
     offset = body.started_at.utcoffset()
     drive = Drive(

@@ -21,6 +21,7 @@ from app.errors import Problem, problems
 from app.ingest import finalize_upload
 from app.jobs import JobQueue
 from app.models import FileKind, Upload, UploadState, utcnow
+from app.ratelimit import UploadRateLimit
 from app.schemas import UploadRead
 from app.storage import Storage, sha256_file
 from app.tus import (
@@ -191,6 +192,7 @@ _WRITE_PROBLEMS = (400, 412, 413, 415, 423, 460, 507)
     status_code=201,
     summary="Create an upload (tus creation, creation-with-upload)",
     responses=problems(*_WRITE_PROBLEMS, 404),
+    dependencies=[UploadRateLimit],
 )
 async def create_upload(
     write: TusWriteDep,
@@ -301,6 +303,7 @@ def get_upload(upload_id: str, principal: DeviceAuth, session: SessionDep) -> Up
     status_code=204,
     summary="Append bytes at Upload-Offset (tus core)",
     responses=problems(*_WRITE_PROBLEMS, 409, 410),
+    dependencies=[UploadRateLimit],
 )
 async def patch_upload(
     upload_id: str,
