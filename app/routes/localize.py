@@ -6,6 +6,7 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 
 from app.deps import DriverAuth, SessionDep
 from app.errors import problems
+from app.ratelimit import InferRateLimit
 from app.runtime.service import Runtime, decode_image, localize, serving
 from app.runtime.sessions import session_key
 from app.schemas import LocalizationRead
@@ -51,6 +52,7 @@ FRAME_PROBLEMS = problems(404, 409, 413, 415)
     response_model=LocalizationRead,
     summary="Localize a frame",
     responses=FRAME_PROBLEMS,
+    dependencies=[InferRateLimit],
 )
 def localize_frame(
     request: Request,

@@ -6,6 +6,7 @@ from fastapi import APIRouter, File, Form, Request, UploadFile
 
 from app.deps import DriverAuth, SessionDep
 from app.errors import Problem
+from app.ratelimit import InferRateLimit
 from app.routes.localize import (
     FRAME_PROBLEMS,
     AreaField,
@@ -37,6 +38,7 @@ PAST_FRAMES = 3
     response_model=NavigateRead,
     summary="Guide to a node",
     responses=FRAME_PROBLEMS,
+    dependencies=[InferRateLimit],
 )
 def navigate(
     request: Request,
