@@ -8,6 +8,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
+from sqlalchemy.exc import DBAPIError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 log = logging.getLogger(__name__)
@@ -168,9 +169,50 @@ def install_problem_handlers(app: FastAPI) -> None:
         )
         return problem_response(problem, request.url.path)
 
+    @app.exception_handler(DBAPIError)
+    async def _database(request: Request, exc: DBAPIError) -> JSONResponse:
+        problem = nul_text_problem(exc)
+        if problem is None:
+            return await _bug(request, exc)
+        return problem_response(problem, request.url.path)
+
     @app.exception_handler(Exception)
     async def _bug(request: Request, exc: Exception) -> JSONResponse:
         # A 5xx is a bug (DESIGN.md); log it whole and tell the client nothing internal.
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         problem = Problem(500, "internal_error", "The server hit an internal error.")
         return problem_response(problem, request.url.path)
+
+
+def holds_nul(value: Any) -> bool:
+    """Whether a value (text, or JSON of texts) holds a NUL, which PostgreSQL cannot store."""
+    # JSON columns arrive wrapped (psycopg's Json keeps the object in .obj).
+    value = getattr(value, "obj", value)
+    if isinstance(value, str):
+        return "\x00" in value
+    if isinstance(value, dict):
+        return any(holds_nul(k) or holds_nul(v) for k, v in value.items())
+    if isinstance(value, list | tuple):
+        return any(holds_nul(v) for v in value)
+    return False
+
+
+def nul_text_problem(exc: DBAPIError) -> Problem | None:
+    """PostgreSQL refuses NUL in text (SQLite stores it): a 422 naming the column, not a 500.
+
+    Path and query values are refused before routing (app.request_guard); this catches what
+    the bodies carry into any text column, so the answer is the same on both databases'
+    contract: nothing is stored, and the client learns which value to fix.
+    """
+    if "NUL" not in str(exc.orig):
+        return None
+    params = exc.params if isinstance(exc.params, dict) else {}
+    names = sorted(name for name, value in params.items() if holds_nul(value))
+    field = names[0] if names else None
+    return Problem(
+        422,
+        "nul_character",
+        f"{field or 'a text value'} holds a NUL character, which no stored text may hold.",
+        fix="Remove the NUL (0x00) characters from the value and send the request again.",
+        field=field,
+    )

@@ -20,6 +20,7 @@ from app.config import Settings
 from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers
 from app.jobs import JobQueue, make_celery
+from app.request_guard import ControlCharacterGuard
 from app.routes import areas, drives, health, jobs, keys, localize, models, navigate, uploads
 from app.runtime import MapCache
 from app.runtime.models import ModelCache
@@ -115,6 +116,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     install_problem_handlers(app)
+    app.add_middleware(ControlCharacterGuard)  # inside Tus: its 404s carry Tus-Resumable too
     app.add_middleware(TusHeadersMiddleware)
     if settings.cors_origins:
         app.add_middleware(

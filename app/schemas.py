@@ -6,12 +6,25 @@ from typing import Any, Literal, Self
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from app.errors import holds_nul
 from app.models import DriveState, FileKind, JobStatus, Role, UploadState
 
 _LABEL_KEY = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 
-class Intrinsics(BaseModel):
+class InputModel(BaseModel):
+    """A request body. No text of ours holds NUL, and PostgreSQL cannot store it (SQLite can):
+    refusing it here gives the same 422, naming the field, on both databases."""
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _no_nul(cls, value: Any) -> Any:
+        if holds_nul(value):
+            raise ValueError("holds a NUL (0x00) character; remove it")
+        return value
+
+
+class Intrinsics(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     fx_px: float = Field(gt=0, description="Focal length along x, pixels.")
@@ -20,7 +33,7 @@ class Intrinsics(BaseModel):
     cy_px: float = Field(ge=0, description="Principal point y, pixels.")
 
 
-class Camera(BaseModel):
+class Camera(InputModel):
     """The phone camera as mounted: frame rate, resolution, field of view, height above road."""
 
     model_config = ConfigDict(extra="forbid")
@@ -45,7 +58,7 @@ class Camera(BaseModel):
         return self
 
 
-class DriveCreate(BaseModel):
+class DriveCreate(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     device_id: str = Field(min_length=1, max_length=200, description="The phone's stable id.")
@@ -151,7 +164,7 @@ class DrivePage(BaseModel):
     next_cursor: str | None = Field(description="Pass as `cursor` for the next page; null at end.")
 
 
-class KeyCreate(BaseModel):
+class KeyCreate(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     role: Role
@@ -221,7 +234,7 @@ class JobPage(BaseModel):
     next_cursor: str | None
 
 
-class Bounds(BaseModel):
+class Bounds(InputModel):
     """A WGS84 box: the area's extent. Drives whose tracks touch it feed its map."""
 
     model_config = ConfigDict(extra="forbid")
@@ -241,7 +254,7 @@ class Bounds(BaseModel):
         return self
 
 
-class AreaCreate(BaseModel):
+class AreaCreate(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str = Field(min_length=1, max_length=100)
@@ -260,7 +273,7 @@ class AreaRead(BaseModel):
     created_at: datetime
 
 
-class NodeIn(BaseModel):
+class NodeIn(InputModel):
     """An intersection as an admin gives it: centre and radius (paper's map input)."""
 
     model_config = ConfigDict(extra="forbid")
@@ -275,7 +288,7 @@ class NodeIn(BaseModel):
     radius_m: float = Field(gt=0, le=200)
 
 
-class NodesPut(BaseModel):
+class NodesPut(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     nodes: list[NodeIn] = Field(max_length=10_000)
@@ -292,7 +305,7 @@ class NodeRead(BaseModel):
     source: str
 
 
-class AcceptProposals(BaseModel):
+class AcceptProposals(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     node_ids: list[str] | None = Field(None, description="Proposals to accept; null: all.")
@@ -335,7 +348,7 @@ class RouteRead(BaseModel):
     geometry: dict[str, Any] = Field(description="GeoJSON LineString, lon/lat.")
 
 
-class CollectionPlanIn(BaseModel):
+class CollectionPlanIn(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     budget_m: float = Field(gt=0, le=2_000_000, description="Distance the drivers can drive.")
@@ -368,7 +381,7 @@ ModelStateName = Literal["training", "candidate", "active", "retired", "failed"]
 OptionScalar = str | int | float | bool
 
 
-class TrainConfigIn(BaseModel):
+class TrainConfigIn(InputModel):
     """One net to train: its kind, a name for the registry, and the trainer's settings."""
 
     model_config = ConfigDict(extra="forbid")
@@ -384,7 +397,7 @@ class TrainConfigIn(BaseModel):
     seed: int = Field(0, ge=0)
 
 
-class TrainRequest(BaseModel):
+class TrainRequest(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     configs: list[TrainConfigIn] = Field(min_length=1, max_length=8)
@@ -446,7 +459,7 @@ class TrainQueued(BaseModel):
     jobs: list[JobRead]
 
 
-class PromoteIn(BaseModel):
+class PromoteIn(InputModel):
     model_config = ConfigDict(extra="forbid")
 
     force: bool = Field(False, description="Promote even when worse than the active model.")
