@@ -444,7 +444,9 @@ def _declared_success(method: str, path: str) -> set[int]:
 
 
 @pytest.mark.parametrize(("method", "path"), OPERATIONS, ids=[f"{m} {p}" for m, p in OPERATIONS])
-def test_every_caller_gets_what_the_table_says(world: World, method: str, path: str) -> None:
+def test_every_caller_gets_what_the_table_says(
+    world: World, method: str, path: str, record_property: Callable[[str, object], None]
+) -> None:
     access: Access | None = ACCESS.get((method, path))
     assert access is not None, (
         f"{method} {path} is not in app.access.ACCESS: add who may call it, and a recipe for a "
@@ -455,7 +457,9 @@ def test_every_caller_gets_what_the_table_says(world: World, method: str, path: 
     assert access.ok in _declared_success(method, path), (method, path, access.ok)
 
     wrong = []
-    for label, caller, role, key in _callers(world):
+    callers = _callers(world)
+    record_property("cells", len(callers))  # bench/harden.py sums them over the routes
+    for label, caller, role, key in callers:
         want = expected_status(access, caller, role)
         resp = _send(world.http, recipe(world), key)
         if resp.status_code != want:
@@ -470,6 +474,7 @@ def test_every_caller_gets_what_the_table_says(world: World, method: str, path: 
                 body = resp.json()
                 assert body["status"] == want, (label, resp.text)
                 assert _code_fits(body["code"], want, caller), (label, resp.text)
+    record_property("wrong", len(wrong))
     assert not wrong, f"{method} {path}:\n" + "\n".join(wrong)
 
 
