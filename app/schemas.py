@@ -493,8 +493,18 @@ class LocalizationRead(BaseModel):
     heading_deg: float | None = Field(description="Direction of travel, clockwise of north.")
     segment: str | None = Field(description="The map segment the car is on.")
     dist_along_m: float | None = Field(description="Distance along that segment.")
-    confidence: float = Field(description="[0, 1]: how sure the net is of this frame's dot.")
-    smoothed: bool = Field(description="Smoothed over the session's recent frames (Ours3).")
+    confidence: float = Field(
+        description="[0, 1]: how sure the net is of this frame's dot (the mean dot probability "
+        "over the decoded disc); for a PoseNet localizer, which regresses the pose, "
+        "exp(-d / 10 m) with d the regressed position's distance to the nearest mapped road."
+    )
+    smoothed: bool = Field(description="Smoothed over the session's recent frames.")
+    smoothing: Literal["none", "ours3", "ours4"] = Field(
+        "none",
+        description="How: none (no session), ours3 (projection and a line fit over the last "
+        "seconds) or ours4 (a particle filter on the road graph; heading and segment are its "
+        "road's).",
+    )
     session: str | None
     frames_in_session: int
     t_s: float = Field(description="The frame's time as used (the client's, or the server's).")

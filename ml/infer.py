@@ -11,7 +11,17 @@ on the output grid; the confidence is the mean dot probability over the decoded 
 perfect dot, near 0 when the net barely found one). A session smooths the per-frame answers
 over time with Ours3 (`smooth_history`: projection onto the map and a causal line fit over the
 last seconds, ml.postprocess.project_and_smooth), whose state is just the recent per-frame
-answers, so it can live in a shared cache and two API workers give the same answer.
+answers, so it can live in a shared cache and two API workers give the same answer. Or with
+Ours4 (`filter_step`: ml.postprocess_filter's particle filter on the road graph, the
+localization benchmark's best), whose state is a small particle set serialised into the
+session (`SESSION_PARTICLES` particles, its random stream seeded from the session and the
+step, so any worker continues it exactly).
+
+PoseNet runs (posenet15 / posenet17) serve too: the net regresses (x, y) in the output grid's
+normalised units and the heading as (cos, sin) (ml.nets.posenet); there is no dot map, so the
+confidence is the regressed position's closeness to a mapped road, exp(-d / 10 m) (1 on a
+road, 0.37 at 10 m: a regression says nothing of its own doubt, and a pose far from every
+road the car can be on is the one sign of a wrong one), and Ours4 falls back to Ours3.
 
 Navigation of one frame (paper § Learning to Navigate): the current RGB frame, three gray
 frames of the last 2 s, and the two 1 px = 1 m map crops around the pose (all roads; the
@@ -33,6 +43,7 @@ import numpy.typing as npt
 
 from ml.data.localize import RGB_MEAN, RGB_STD, output_grid
 from ml.postprocess import Estimate, Estimates, SmoothConfig, decode_frame, project_and_smooth
+from ml.postprocess_filter import FilterConfig, FilterOutput, RoadGraphFilter
 from ml.roadmap.graph import SegmentId
 from ml.roadmap.map import RoadMap
 from ml.roadmap.project import MapProjector, ProjectConfig
@@ -96,8 +107,18 @@ class LocalizerSpec:
     dot_radius_px: float = 15.0
     margin_m: float = 20.0
     out_maps: int = 1  # 1: dot; 2: dot + half-dot (heading)
+    method: str = "seg"  # a posenet method regresses the pose: no dot map
+    smoothing: str | None = None  # a session's smoothing when the request names none
+
+    @property
+    def regression(self) -> bool:
+        return self.method in POSENET_METHODS
 
     def __post_init__(self) -> None:
+        if self.method not in (*SEG_METHODS, *POSENET_METHODS):
+            raise ValueError(f"LocalizerSpec.method {self.method!r} is not a served method")
+        if self.smoothing not in (None, *SMOOTHING_METHODS):
+            raise ValueError(f"LocalizerSpec.smoothing must be one of {SMOOTHING_METHODS}")
         if self.out_maps not in (1, 2):
             raise ValueError("LocalizerSpec.out_maps must be 1 or 2")
         if not self.dot_radius_px >= 1.0:
@@ -109,16 +130,27 @@ class LoadedLocalizer:
     forward: Forward
     spec: LocalizerSpec
     grid: AreaRaster  # the output grid on the model's map
+    road_projector: MapProjector | None = None  # PoseNet's confidence: distance to a road
 
     @classmethod
     def build(cls, forward: Forward, spec: LocalizerSpec, road_map: RoadMap) -> LoadedLocalizer:
-        return cls(forward, spec, output_grid(road_map, spec.out_size_px, spec.margin_m))
+        grid = output_grid(road_map, spec.out_size_px, spec.margin_m)
+        # No distance cut-off: the confidence falls off smoothly however far the pose is.
+        roads = (
+            MapProjector.build(road_map, ProjectConfig(max_dist_m=math.inf))
+            if spec.regression
+            else None
+        )
+        return cls(forward, spec, grid, roads)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FrameLocalization:
     estimate: Estimate  # local frame, metres and radians CCW from x
     confidence: float  # [0, 1]
+    # The dot (and half-dot) probability maps on the output grid, for Ours4; None for PoseNet.
+    dot_prob: FloatArray | None = None
+    half_prob: FloatArray | None = None
 
 
 def prepare_rgb(image: U8Array, size_px: tuple[int, int]) -> npt.NDArray[np.float32]:
@@ -142,8 +174,11 @@ def _disc_mean(prob: FloatArray, grid: AreaRaster, estimate: Estimate, radius_px
 
 
 def localize_frame(model: LoadedLocalizer, image: U8Array) -> FrameLocalization:
-    """One RGB frame (H, W, 3) uint8 -> its pose estimate (ml.postprocess.decode_frame)."""
+    """One RGB frame (H, W, 3) uint8 -> its pose estimate (ml.postprocess.decode_frame, or
+    PoseNet's regression)."""
     (logits, *_) = model.forward(prepare_rgb(image, model.spec.rgb_size_px))
+    if model.spec.regression:
+        return _posenet_frame(model, np.asarray(logits[0], np.float64))
     probs = _sigmoid(logits[0])
     half = probs[1] if model.spec.out_maps > 1 and probs.shape[0] > 1 else None
     estimate = decode_frame(probs[0], half, model.grid, model.spec.dot_radius_px)
@@ -152,7 +187,33 @@ def localize_frame(model: LoadedLocalizer, image: U8Array) -> FrameLocalization:
         if estimate.valid
         else 0.0
     )
-    return FrameLocalization(estimate, confidence)
+    return FrameLocalization(estimate, confidence, probs[0], half)
+
+
+POSENET_CONFIDENCE_M = 10.0  # distance to a road at which PoseNet's confidence is 1/e
+
+
+def posenet_norm(grid: AreaRaster) -> tuple[float, float, float]:
+    """(centre_x_m, centre_y_m, half_extent_m): ml.tasks.localizer.grid_pose_norm, in numpy
+    (the same arithmetic; that module imports torch)."""
+    w, h = grid.width_px, grid.height_px
+    centre = grid.to_m(np.array([(w - 1) / 2.0, (h - 1) / 2.0]))
+    return float(centre[0]), float(centre[1]), max(w, h) / (2.0 * grid.px_per_m)
+
+
+def _posenet_frame(model: LoadedLocalizer, out: FloatArray) -> FrameLocalization:
+    """PoseNet's (4,) output -> the pose (ml.nets.posenet.decode_pose) and the confidence of
+    the module docstring."""
+    cx, cy, half_m = posenet_norm(model.grid)
+    x_m, y_m = float(out[0] * half_m + cx), float(out[1] * half_m + cy)
+    heading = math.atan2(float(out[3]), float(out[2]))
+    ok = math.isfinite(x_m) and math.isfinite(y_m) and math.isfinite(heading)
+    if not ok:
+        return FrameLocalization(Estimate(math.nan, math.nan, math.nan, False, False), 0.0)
+    assert model.road_projector is not None  # built for every regression spec
+    dist_m = float(model.road_projector.project([[x_m, y_m]]).dist_m[0])
+    confidence = math.exp(-dist_m / POSENET_CONFIDENCE_M)
+    return FrameLocalization(Estimate(x_m, y_m, heading, True, True), confidence)
 
 
 @dataclass(frozen=True)
@@ -209,6 +270,83 @@ def smooth_history(
     t = np.array([o.t_s for o in history], dtype=np.float64)
     out = project_and_smooth(t, estimates, road_map, config, projector)
     return out[len(history) - 1]
+
+
+SESSION_PARTICLES = 256  # small: the particle set travels through the session cache per frame
+
+
+def session_filter(road_map: RoadMap, model: LoadedLocalizer) -> RoadGraphFilter:
+    """The Ours4 filter of a session on this map and model, without state: one per (map,
+    model) in a process; filter_step copies it for each frame (its map table is the costly
+    part, its particle state is small)."""
+    config = FilterConfig(n_particles=SESSION_PARTICLES)
+    return RoadGraphFilter(road_map, model.grid, model.spec.dot_radius_px, config)
+
+
+def _b64(array: npt.NDArray[Any]) -> str:
+    import base64
+
+    return base64.b64encode(np.ascontiguousarray(array).tobytes()).decode()
+
+
+def _unb64(text: str, dtype: type[np.generic]) -> npt.NDArray[Any]:
+    import base64
+
+    return np.frombuffer(base64.b64decode(text), dtype=dtype).copy()
+
+
+@dataclass(frozen=True)
+class FilterStep:
+    output: FilterOutput
+    state: dict[str, Any]  # JSON: what the next frame's filter_step starts from
+    last_informative_t_s: float | None  # the last frame whose dot map carried information
+
+
+def filter_step(
+    template: RoadGraphFilter,
+    state: dict[str, Any] | None,
+    seed: int,
+    t_s: float,
+    frame: FrameLocalization,
+) -> FilterStep:
+    """One Ours4 step of a session: the particles of `state` (None: a new track; from
+    filter_step before, on the same template) moved to t_s and weighed by this frame's dot
+    map. Exact and deterministic: the random stream is seeded by (seed, step), so two
+    workers continuing the same state give the same answer."""
+    import copy
+
+    if frame.dot_prob is None:
+        raise ValueError("Ours4 needs the frame's dot map (a segmentation localizer)")
+    filt = copy.copy(template)  # shares the map table; the particle arrays are set below
+    filt.reset()
+    steps = 0
+    last_info: float | None = None
+    if state is not None:
+        steps = int(state["steps"])
+        last_info = state.get("last_informative_t_s")
+        filt.seg = _unb64(state["seg"], np.int64)
+        filt.s_m = _unb64(state["s_m"], np.float64)
+        filt.speed_mps = _unb64(state["speed_mps"], np.float64)
+        filt.weight = _unb64(state["weight"], np.float64)
+        # The filter's own clock and start flag (ml.postprocess_filter keeps them private;
+        # this is its serialisation, kept beside the one caller that needs it).
+        filt._t_s = float(state["t_s"])
+        filt._initialised = bool(state["initialised"])
+    filt.rng = np.random.default_rng([seed, steps])
+    out = filt.step(t_s, frame.dot_prob, frame.half_prob)
+    if out.informative:
+        last_info = t_s
+    new_state = {
+        "steps": steps + 1,
+        "t_s": t_s,
+        "initialised": bool(filt._initialised),
+        "last_informative_t_s": last_info,
+        "seg": _b64(filt.seg.astype(np.int64)),
+        "s_m": _b64(filt.s_m.astype(np.float64)),
+        "speed_mps": _b64(filt.speed_mps.astype(np.float64)),
+        "weight": _b64(filt.weight.astype(np.float64)),
+    }
+    return FilterStep(out, new_state, last_info)
 
 
 @dataclass(frozen=True)
@@ -341,6 +479,8 @@ def ego_to_local(points_m: FloatArray, pose: tuple[float, float, float]) -> Floa
 
 SERVING = "serving.json"  # the spec inference needs, written beside a run's checkpoint
 SEG_METHODS = ("seg", "ours1", "ours2")
+POSENET_METHODS = ("posenet15", "posenet17")
+SMOOTHING_METHODS = ("ours3", "ours4")
 COMMAND_METHODS = ("pilotnet7", "hecker7")
 
 
@@ -366,8 +506,8 @@ def _state_dict(run_dir: Path) -> dict[str, Any]:
 def write_serving_spec(run_dir: Path, first_train_frames: Path | None = None) -> dict[str, Any]:
     """Write serving.json for a finished run (its config.json says the task) and return it.
 
-    Localizer: the task's sizes; only the segmentation methods serve (PoseNet regresses a
-    pose without a dot, and is not served yet). Navigator: the frame sizes it was trained on
+    Localizer: the task's method and sizes (PoseNet's output grid is its position's
+    normalisation). Navigator: the frame sizes it was trained on
     (those of the first training drive's frame store: the dataset feeds stored frames as they
     are), its crop size, and whether it outputs points or commands.
     """
@@ -382,10 +522,8 @@ def write_serving_spec(run_dir: Path, first_train_frames: Path | None = None) ->
         from ml.tasks.localizer import LocalizerTask
 
         loc = LocalizerTask.from_options(options)
-        if loc.method not in SEG_METHODS:
-            raise ValueError(
-                f"localizer method {loc.method!r} cannot serve: use one of {SEG_METHODS}"
-            )
+        if loc.method not in (*SEG_METHODS, *POSENET_METHODS):
+            raise ValueError(f"localizer method {loc.method!r} has no serving spec")
         spec = {
             "kind": "localizer",
             "method": loc.method,
@@ -433,6 +571,8 @@ def localizer_spec(data: dict[str, Any]) -> LocalizerSpec:
         dot_radius_px=float(data["dot_radius_px"]),
         margin_m=float(data["margin_m"]),
         out_maps=int(data["out_maps"]),
+        method=str(data.get("method", "seg")),
+        smoothing=data.get("smoothing"),
     )
 
 

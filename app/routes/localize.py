@@ -1,6 +1,6 @@
 """POST /v1/localize: where is the car, from one camera frame (issue 17, driver role)."""
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, File, Form, Request, UploadFile
 
@@ -24,7 +24,17 @@ SessionField = Annotated[
         alias="session",
         pattern=SESSION_PATTERN,
         description="Any id the phone keeps for one drive: estimates are then smoothed over "
-        "its recent frames (Ours3), and /v1/navigate finds its past frames there.",
+        "its recent frames (Ours4 by default, or `smoothing`), and /v1/navigate finds its past "
+        "frames there.",
+    ),
+]
+SmoothingField = Annotated[
+    Literal["ours3", "ours4"] | None,
+    Form(
+        description="A session's smoothing: ours4 (a particle filter on the road graph, the "
+        "default: the localization benchmark's best) or ours3 (projection onto the map and a "
+        "line fit over the last seconds); default: the model's serving spec's, else ours4. "
+        "A PoseNet localizer (no dot map) always smooths with ours3."
     ),
 ]
 TimeField = Annotated[
@@ -62,6 +72,7 @@ def localize_frame(
     area_id: AreaField,
     session_id: SessionField = None,
     t_s: TimeField = None,
+    smoothing: SmoothingField = None,
 ) -> LocalizationRead:
     """The car's position on the area's active map (local frame and lat/lon), heading, the
     segment and distance along it, from the active localizer; or `localized: false` and
@@ -70,4 +81,4 @@ def localize_frame(
     runtime = runtime_of(request)
     found = serving(session, runtime, principal.fleet_id, area_id, "localizer")
     key = session_key(principal.fleet_id, found.area.id, session_id) if session_id else None
-    return localize(found, runtime, image, key, session_id, t_s).read
+    return localize(found, runtime, image, key, session_id, t_s, smoothing).read

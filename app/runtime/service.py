@@ -1,18 +1,24 @@
-"""localize() and navigate(): what /v1/localize and /v1/navigate run (issue 17).
+"""localize() and guidance(): what /v1/localize, /v1/navigate and /v1/stream run (issue 17).
 
-The routes are plain `def` functions, so FastAPI runs them, and this code, in its thread pool:
-inference never blocks the event loop. Here: which models and maps serve (the area's active
-map and active models, looked up per request so a promotion shows at once), the frame's
-checks (JPEG or PNG, not empty, not huge: read from the header before any pixel is decoded),
-the session's history, and the calls into ml.infer (imported lazily: no torch in the routes).
+The HTTP routes are plain `def` functions, so FastAPI runs them, and this code, in its thread
+pool; the stream calls it through anyio.to_thread: inference never blocks the event loop.
+Here: which models and maps serve (the area's active map and active models, looked up per
+request so a promotion shows at once), the frame's checks (JPEG or PNG, not empty, not huge:
+read from the header before any pixel is decoded), the session's history and its smoothing
+(Ours3, or Ours4's particles), the route and the trajectory, and the calls into ml.infer
+(imported lazily: no torch in the routes).
 """
 
 import base64
+import collections
+import hashlib
 import io
 import math
+import threading
 import time
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -22,14 +28,24 @@ from sqlalchemy.orm import Session
 from app import areas, registry
 from app.errors import Problem
 from app.models import Area, MapVersion, ModelVersion
-from app.runtime.maps import MAP_DOCUMENT, LoadedMap, MapCache
+from app.runtime.maps import MAP_DOCUMENT, LoadedMap, MapCache, route_geojson
 from app.runtime.models import ModelCache, ModelRef
 from app.runtime.sessions import SessionStore
-from app.schemas import LocalizationRead, PositionRead, ServingModelRead
+from app.schemas import (
+    InstructionRead,
+    LocalizationRead,
+    NavigateRead,
+    PositionRead,
+    RouteRead,
+    ServingModelRead,
+    TrajectoryPointRead,
+)
 from ml.geo import heading_rad_to_bearing_deg
+from ml.roadmap.graph import RoadId
+from ml.roadmap.routing import NoRouteError, plan_route
 
 if TYPE_CHECKING:
-    from ml.infer import Observation
+    from ml.infer import FrameLocalization, LoadedLocalizer, Observation
 
 U8Array = npt.NDArray[np.uint8]
 
@@ -42,6 +58,36 @@ MAX_HISTORY = 200
 GRAY_HW_PX = (54, 96)  # gray frames kept for the navigator (ml.nets.navigator.GRAY_HW_PX)
 GRAY_KEEP_S = 2.6  # the navigator looks back 2 s
 PAST_TOLERANCE_S = 0.4  # a kept gray frame stands for t - offset when this close
+PAST_FRAMES = 3  # the navigator's past frames (ml.infer.GRAY_FRAMES)
+Smoothing = Literal["ours3", "ours4"]
+SMOOTHINGS: tuple[Smoothing, ...] = ("ours3", "ours4")
+# The localization benchmark's best post-processing (bench/results/localize.json: ours4
+# 96 m mean / 11 m median against ours3's 109 / 20), so a session gets it unless the request
+# or the model's serving spec says otherwise.
+DEFAULT_SMOOTHING: Smoothing = "ours4"
+OURS4_COAST_S = HISTORY_S  # Ours4 answers this long after its last informative frame, no more
+
+
+class FilterTemplates:
+    """(map version, model) -> the Ours4 filter built on that map for that model's grid,
+    without particles (ml.infer.session_filter); least recently used evicted."""
+
+    def __init__(self, size: int = 8) -> None:
+        self.size = size
+        self._items: collections.OrderedDict[tuple[str, str], Any] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple[str, str], build: Callable[[], Any]) -> Any:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+        made = build()  # outside the lock: a map table takes a moment; a race builds twice
+        with self._lock:
+            self._items[key] = made
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return made
 
 
 @dataclass(frozen=True)
@@ -51,6 +97,7 @@ class Runtime:
     maps: MapCache
     models: ModelCache
     sessions: SessionStore
+    filters: FilterTemplates = field(default_factory=FilterTemplates)
 
 
 # --------------------------------------------------------------------------- frames
@@ -210,6 +257,85 @@ def _gray_frames(state: dict[str, Any], t_s: float) -> list[tuple[float, U8Array
     return out
 
 
+def smoothing_of(requested: str | None, model: "LoadedLocalizer") -> Smoothing:
+    """The session's smoothing: the request's, else the model's serving spec's, else the
+    default; Ours4 reads dot maps, so a PoseNet (regression) localizer gets Ours3."""
+    chosen = requested or model.spec.smoothing or DEFAULT_SMOOTHING
+    if chosen not in SMOOTHINGS:
+        raise Problem(
+            422,
+            "unknown_smoothing",
+            f"smoothing {chosen!r} is not one of {', '.join(SMOOTHINGS)}.",
+            fix="Send smoothing=ours3 or smoothing=ours4, or leave it out.",
+            field="smoothing",
+        )
+    if chosen == "ours4" and model.spec.regression:
+        return "ours3"
+    return "ours4" if chosen == "ours4" else "ours3"
+
+
+def _session_seed(session_key: str) -> int:
+    # Deterministic across workers and restarts (Python's hash() is salted per process).
+    return int(hashlib.sha256(session_key.encode()).hexdigest()[:15], 16)
+
+
+def _ours4_start(entry: dict[str, Any] | None, track: str, t_s: float) -> dict[str, Any] | None:
+    """Which particle state this frame continues: the last frame's after its step; the state
+    before it when this is the same frame again (a retry must not weigh it twice); none for a
+    new track (another map or model, a clock that went back, a gap longer than the history)."""
+    if not entry or entry.get("track") != track:
+        return None
+    last = float(entry["t_s"])
+    if t_s == last:
+        before: dict[str, Any] | None = entry.get("before")
+        return before
+    if t_s < last or t_s - last > HISTORY_S:
+        return None
+    after: dict[str, Any] = entry["after"]
+    return after
+
+
+@dataclass(frozen=True)
+class _Smoothed:
+    x_m: float
+    y_m: float
+    heading_rad: float | None
+    segment: str | None = None  # known when the smoother runs on the graph (Ours4)
+    dist_along_m: float | None = None
+
+
+def _ours4(
+    serving_: Serving,
+    runtime: Runtime,
+    loaded: "LoadedLocalizer",
+    raw: "FrameLocalization",
+    state: dict[str, Any],
+    session_key: str,
+    t: float,
+) -> tuple[_Smoothed | None, dict[str, Any]]:
+    from ml import infer
+
+    track = f"{serving_.active.id}:{serving_.model.id}"
+    template = runtime.filters.get(
+        (serving_.active.id, serving_.model.id),
+        lambda: infer.session_filter(serving_.active_map.road_map, loaded),
+    )
+    entry = state.get("ours4")
+    start = _ours4_start(entry, track, t)
+    step = infer.filter_step(template, start, _session_seed(session_key), t, raw)
+    kept = {"track": track, "t_s": t, "before": start, "after": step.state}
+    last = step.last_informative_t_s
+    # Before its first informative frame the particles are spread over the whole map, and
+    # long after its last one they are a guess: no position then, rather than a made-up one.
+    if last is None or t - last > OURS4_COAST_S:
+        return None, kept
+    out = step.output
+    return (
+        _Smoothed(out.x_m, out.y_m, out.heading_rad, str(out.segment), float(out.s_m)),
+        kept,
+    )
+
+
 def localize(
     serving_: Serving,
     runtime: Runtime,
@@ -217,30 +343,46 @@ def localize(
     session_key: str | None,
     session_id: str | None,
     t_s: float | None,
+    smoothing: str | None = None,
 ) -> Located:
+    """One frame -> its localization; with a session, smoothed over the session's recent
+    frames (Ours3 or Ours4: smoothing_of) and the session's state updated."""
     from ml import infer
 
     t = float(t_s) if t_s is not None else time.time()
     loaded = runtime.models.localizer(model_ref(serving_.model), serving_.model_map)
+    method = smoothing_of(smoothing, loaded)
     raw = infer.localize_frame(loaded, image)
     state = (runtime.sessions.get(session_key) or {}) if session_key else {}
     history = [*_observations(state, t), infer.Observation.of(t, raw.estimate)][-MAX_HISTORY:]
     gray = _gray_frames(state, t)
     road_map = serving_.active_map.road_map
-    est = infer.smooth_history(history, road_map, serving_.active_map.smoothing_projector)
+    smoothed: _Smoothed | None
+    ours4_entry = None
+    if session_key and method == "ours4":
+        smoothed, ours4_entry = _ours4(serving_, runtime, loaded, raw, state, session_key, t)
+    else:
+        # Without a session this is the frame's own estimate projected onto the map.
+        est = infer.smooth_history(history, road_map, serving_.active_map.smoothing_projector)
+        smoothed = (
+            _Smoothed(est.x_m, est.y_m, est.heading_rad if est.heading_valid else None)
+            if est.valid
+            else None
+        )
     if session_key:
         kept = [*gray, (t, infer.to_gray(image, GRAY_HW_PX))]
-        runtime.sessions.put(
-            session_key,
-            {
-                "obs": [o.__dict__ for o in history],
-                "gray": [[gt, base64.b64encode(g.tobytes()).decode()] for gt, g in kept],
-            },
-        )
+        new_state: dict[str, Any] = {
+            "obs": [o.__dict__ for o in history],
+            "gray": [[gt, base64.b64encode(g.tobytes()).decode()] for gt, g in kept],
+        }
+        if ours4_entry is not None:
+            new_state["ours4"] = ours4_entry
+        runtime.sessions.put(session_key, new_state)
     active = serving_.active
     common = {
         "confidence": round(raw.confidence, 4),
         "smoothed": session_key is not None and len(history) > 1,
+        "smoothing": method if session_key else "none",
         "session": session_id,
         "frames_in_session": len(history) if session_key else 0,
         "t_s": t,
@@ -248,7 +390,7 @@ def localize(
         "map_version": active.version,
         "stale": registry.is_stale(serving_.model, active.version),
     }
-    if not est.valid:
+    if smoothed is None:
         reason = "off_map" if any(o.x_m is not None for o in history) else "no_dot_found"
         read = LocalizationRead(
             localized=False,
@@ -260,26 +402,38 @@ def localize(
             **common,
         )
         return Located(read, None, gray)
-    heading = est.heading_rad if est.heading_valid else None
-    place = infer.place_on_map(serving_.active_map.projector, est.x_m, est.y_m, heading)
-    heading_rad = heading if heading is not None else (place.heading_rad if place else math.nan)
-    lat, lon = serving_.active_map.frame.to_wgs84(est.x_m, est.y_m)
+    heading = smoothed.heading_rad
+    segment: str | None
+    if smoothed.segment is not None:
+        segment, dist_along = smoothed.segment, smoothed.dist_along_m
+        heading_rad = heading if heading is not None else math.nan
+    else:
+        place = infer.place_on_map(
+            serving_.active_map.projector, smoothed.x_m, smoothed.y_m, heading
+        )
+        segment = str(place.segment) if place else None
+        dist_along = place.dist_along_m if place else None
+        heading_rad = heading if heading is not None else (place.heading_rad if place else math.nan)
+    lat, lon = serving_.active_map.frame.to_wgs84(smoothed.x_m, smoothed.y_m)
     read = LocalizationRead(
         localized=True,
         reason=None,
         position=PositionRead(
-            x_m=round(est.x_m, 3), y_m=round(est.y_m, 3), lat=float(lat), lon=float(lon)
+            x_m=round(smoothed.x_m, 3),
+            y_m=round(smoothed.y_m, 3),
+            lat=float(lat),
+            lon=float(lon),
         ),
         heading_deg=(
             round(float(heading_rad_to_bearing_deg(heading_rad)), 2)
             if math.isfinite(heading_rad)
             else None
         ),
-        segment=str(place.segment) if place else None,
-        dist_along_m=round(place.dist_along_m, 3) if place else None,
+        segment=segment,
+        dist_along_m=round(dist_along, 3) if dist_along is not None else None,
         **common,
     )
-    return Located(read, (est.x_m, est.y_m, heading_rad), gray)
+    return Located(read, (smoothed.x_m, smoothed.y_m, heading_rad), gray)
 
 
 # --------------------------------------------------------------------------- navigate
@@ -336,4 +490,131 @@ def guide(
         [(float(a), float(b)) for a, b in zip(lat, lon, strict=True)],
         [round(float(v), 3) for v in out.speed_mps],
         [round(math.degrees(float(v)), 2) for v in out.steering_rad],
+    )
+
+
+def check_destination(nav: Serving, destination: str) -> None:
+    """404 when the active map has no such node (before any frame is processed)."""
+    if destination not in nav.active_map.road_map.nodes.ids():
+        raise Problem(
+            404,
+            "node_not_found",
+            f"The active map (version {nav.active.version}) has no node {destination!r}.",
+            fix=f"Pick a node from GET /v1/areas/{nav.area.id}/nodes or the map document.",
+            field="destination",
+        )
+
+
+def _route(nav: Serving, pose: tuple[float, float, float], destination: str) -> Any:
+    """plan_route, with its refusals told apart: the car on no road (its heading agrees with
+    no mapped direction near it), no mapped road into the node, or none reachable from the
+    car's road on the directed graph (one-way: a road is mapped in the directions driven)."""
+    x, y, heading = pose
+    loaded = nav.active_map
+    proj = loaded.projector.project([[x, y]], [heading] if math.isfinite(heading) else None)
+    if not bool(proj.valid[0]):
+        raise Problem(
+            422,
+            "not_on_a_road",
+            f"The car's position ({x:.1f}, {y:.1f}) m, heading {math.degrees(heading):.0f} deg, "
+            "is on no mapped road in that direction: no route starts there.",
+            fix="Send the next frame; the route starts once the car is placed on a road.",
+            field="frame",
+        )
+    start = loaded.projector.seg_ids[int(proj.segment[0])]
+    segments = loaded.road_map.segments
+    if not any(isinstance(s, RoadId) and s.to_node == destination for s in segments):
+        raise Problem(
+            422,
+            "destination_unreachable",
+            f"No mapped road enters node {destination!r} on map version {nav.active.version}: "
+            "it cannot be driven to.",
+            fix=f"Pick a node that a mapped road enters (GET /v1/areas/{nav.area.id}/nodes), "
+            "or map more drives through it.",
+            field="destination",
+        )
+    try:
+        return plan_route(
+            loaded.road_map, loaded.projector, (x, y), heading, destination, graph=loaded.graph
+        )
+    except NoRouteError as exc:
+        raise Problem(
+            422,
+            "destination_unreachable",
+            f"Node {destination!r} cannot be reached from the car's road ({start}) on the "
+            f"directed road graph of map version {nav.active.version} ({exc}).",
+            fix="Pick a destination ahead of the car on a connected road, or map more drives "
+            "(only the directions driven are mapped).",
+            field="destination",
+        ) from exc
+
+
+def guidance(
+    nav: Serving,
+    runtime: Runtime,
+    located: Located,
+    image: U8Array,
+    past_given: list[U8Array] | None,
+    destination: str,
+) -> NavigateRead:
+    """What /v1/navigate answers for a localized frame: the route from the car's pose to
+    `destination`, the navigator's 7-point trajectory (car frame and lat/lon) with speed and
+    steering; past frames from the request, else the session's. 4xx problems when the frame
+    is not localized, the session lacks history, or no route leads there."""
+    if located.pose is None:
+        raise Problem(
+            422,
+            "not_localized",
+            f"The frame could not be localized ({located.read.reason}); no route without "
+            "a position.",
+            fix="Send the next frame; with a session, a frame without a dot is bridged by "
+            "the recent ones.",
+            field="frame",
+            extra={"localization": located.read.model_dump(mode="json")},
+        )
+    offsets = past_offsets_s(nav, runtime)
+    past_frames = past_given or past_from_session(located.gray, located.read.t_s, offsets)
+    if not past_frames:
+        back = ", ".join(f"{o:g}" for o in offsets)
+        raise Problem(
+            409,
+            "not_enough_history",
+            f"The navigator needs frames from about {back} s ago; the session lacks some.",
+            fix="Send `past` (3 frames), or keep sending frames with the same `session` "
+            "(to /v1/localize or here) for 2 s first.",
+            field="session",
+        )
+    route = _route(nav, located.pose, destination)
+    guided = guide(nav, runtime, image, past_frames, located.pose, list(route.segments))
+    return NavigateRead(
+        localization=located.read,
+        route=RouteRead(
+            map_version=nav.active.version,
+            destination=destination,
+            length_m=route.length_m,
+            segments=[str(s) for s in route.segments],
+            instructions=[
+                InstructionRead(
+                    node_id=i.node_id, maneuver=i.maneuver, angle_deg=i.angle_deg, dist_m=i.dist_m
+                )
+                for i in route.instructions
+            ],
+            geometry=route_geojson(nav.active_map, route),
+        ),
+        trajectory=[
+            TrajectoryPointRead(
+                t_s=float(k + 1),
+                x_m=round(float(p[0]), 3),
+                y_m=round(float(p[1]), 3),
+                lat=lat,
+                lon=lon,
+            )
+            for k, (p, (lat, lon)) in enumerate(zip(guided.traj_m, guided.traj_latlon, strict=True))
+        ],
+        speed_mps=guided.speed_mps,
+        steering_deg=guided.steering_deg,
+        past_frames="request" if past_given else "session",
+        model=nav.model_read(),
+        map_version=nav.active.version,
+        stale=nav.model_read().stale or located.read.model.stale,
     )

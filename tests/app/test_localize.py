@@ -22,23 +22,17 @@ from app.models import ModelState, ModelVersion
 from app.server import serve_in_thread
 from ml import infer
 from ml.data.frames import FrameStore
-from ml.roadmap.mapjson import road_map_from_json
 from tests.app.serving_world import (
     Registered,
     Served,
+    direct_localizer,
+    first_localized_frame,
     frame_png,
     new_map_version,
-    register,
-    served,  # noqa: F401  (the session fixture)
 )
 from tests.conftest import FleetKeys
 
 REDIS_URL = "redis://127.0.0.1:6379/0"
-
-
-@pytest.fixture
-def reg(settings: Settings, fleet: FleetKeys, served: Served) -> Registered:  # noqa: F811
-    return register(settings, fleet, served)
 
 
 def post_frame(
@@ -52,10 +46,13 @@ def post_frame(
     role: str = "driver",
     name: str = "frame.png",
     media_type: str = "image/png",
+    smoothing: str | None = None,
 ) -> httpx.Response:
     data: dict[str, Any] = {"area_id": area_id}
     if session is not None:
         data["session"] = session
+    if smoothing is not None:
+        data["smoothing"] = smoothing
     if t_s is not None:
         data["t_s"] = str(t_s)
     return client.post(
@@ -66,24 +63,15 @@ def post_frame(
     )
 
 
-def _direct(served: Served) -> tuple[Any, Any, Any]:  # noqa: F811
-    """The served localizer and map loaded straight through ml.infer, as the runtime does."""
-    road_map, frame = road_map_from_json(json.loads((served.prepared / "map.json").read_text()))
-    run = served.runs["localizer"]
-    spec = infer.localizer_spec(infer.read_serving_spec(run))
-    model = infer.LoadedLocalizer.build(infer.TorchForward(infer.load_module(run)), spec, road_map)
-    return model, road_map, frame
-
-
 def test_localize_answers_as_the_model_does(
     http: httpx.Client,
     fleet: FleetKeys,
     reg: Registered,
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> None:
     """Without a session, each answer is the net's own decoded dot projected onto the map
     (ml.infer on the same frame): localized exactly when the net found a dot near a road."""
-    model, road_map, frame = _direct(served)
+    model, road_map, frame = direct_localizer(served)
     projector = infer.smoothing_projector(road_map)
     store = FrameStore(served.seen_frames)
     localized = 0
@@ -112,63 +100,63 @@ def test_localize_answers_as_the_model_does(
     assert localized > 0
 
 
+@pytest.mark.parametrize("smoothing", ["ours4", "ours3"])
 def test_session_smoothing_is_shared_by_two_workers_through_redis(
     settings: Settings,
     fleet: FleetKeys,
     reg: Registered,
-    served: Served,  # noqa: F811
+    served: Served,
+    smoothing: str,
 ) -> None:
-    """Frames of one session alternate between two app instances; a control session sends
-    the same frames to one instance. With the state in Redis both give the same answers,
-    and the session's history grows by one on whichever worker a frame lands."""
+    """Frames of one session alternate between two app instances sharing a Redis; a third
+    instance, with its sessions in its own process, gets the same session's frames alone.
+    With the state in Redis the two workers answer exactly as the lone one (Ours4 too: its
+    particles travel in the session, their random stream seeded by the session), and the
+    session's history grows by one on whichever worker a frame lands."""
     store = FrameStore(served.seen_frames)
-    shared, control = uuid.uuid4().hex, uuid.uuid4().hex
+    session = uuid.uuid4().hex
     redis_settings = settings.model_copy(update={"cache_url": REDIS_URL})
     with (
         serve_in_thread(create_app(redis_settings)) as url_a,
         serve_in_thread(create_app(redis_settings)) as url_b,
+        serve_in_thread(create_app(settings)) as url_alone,
         httpx.Client(base_url=url_a, timeout=60) as a,
         httpx.Client(base_url=url_b, timeout=60) as b,
+        httpx.Client(base_url=url_alone, timeout=60) as alone,
     ):
-        model, road_map, _ = _direct(served)
-        projector = infer.smoothing_projector(road_map)
-        # Start where the net places the car on a road (ml.infer on the same frame), then 1 s
-        # apart for 10 s: every frame stays in the session's history (HISTORY_S).
-        start = next(
-            i
-            for i in range(0, len(store) - 50, 5)
-            if infer.smooth_history(
-                [
-                    infer.Observation.of(
-                        0.0, infer.localize_frame(model, np.asarray(store[i][0])).estimate
-                    )
-                ],
-                road_map,
-                projector,
-            ).valid
-        )
+        # Start where the net places the car on a road, then 1 s apart for 10 s: every
+        # frame stays in the session's history (HISTORY_S).
+        start = first_localized_frame(served, store)
         localized = 0
         for k, i in enumerate(range(start, start + 50, 5)):
             png, t_s = frame_png(store, i), float(store[i][2])
+            worker = a if k % 2 == 0 else b
             got = post_frame(
-                a if k % 2 == 0 else b, fleet, reg.area_id, png, session=shared, t_s=t_s
+                worker, fleet, reg.area_id, png, session=session, t_s=t_s, smoothing=smoothing
             )
-            want = post_frame(a, fleet, reg.area_id, png, session=control, t_s=t_s)
+            want = post_frame(
+                alone, fleet, reg.area_id, png, session=session, t_s=t_s, smoothing=smoothing
+            )
             assert got.status_code == want.status_code == 200, got.text
             g, w = got.json(), want.json()
             assert g["frames_in_session"] == w["frames_in_session"] == k + 1
-            assert g["smoothed"] == (k > 0)
-            g.pop("session"), w.pop("session")
+            assert g["smoothed"] == (k > 0) and g["smoothing"] == smoothing
             assert g == w
             localized += g["localized"]
         assert localized > 0
+        # The same frame sent again (a retry) is answered as the first time: Ours4 redoes
+        # its step from the state before it instead of weighing the frame twice.
+        again = post_frame(
+            b, fleet, reg.area_id, png, session=session, t_s=t_s, smoothing=smoothing
+        )
+        assert again.json() == g
 
 
 def test_in_process_sessions_are_per_worker(
     settings: Settings,
     fleet: FleetKeys,
     reg: Registered,
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> None:
     """The control for the Redis test: without a shared cache, a session's frames on the
     other worker start a history of their own."""
@@ -253,7 +241,7 @@ def test_stale_after_a_new_map_and_no_active_model(
     settings: Settings,
     fleet: FleetKeys,
     reg: Registered,
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> None:
     png = frame_png(FrameStore(served.test_frames), 0)
     first = post_frame(http, fleet, reg.area_id, png).json()

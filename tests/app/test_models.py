@@ -15,9 +15,9 @@ import pytest
 from sqlalchemy.exc import IntegrityError
 
 from app.config import Settings
-from app.db import make_engine, make_sessionmaker, session_scope
-from app.models import Area, MapVersion, ModelState, ModelVersion, utcnow
-from app.storage import storage_from_settings
+from app.db import session_scope
+from app.models import ModelState, ModelVersion
+from tests.app.serving_world import add_area, add_map_version, db, file_entry, next_map_version
 from tests.conftest import FleetKeys
 
 
@@ -27,57 +27,15 @@ class World:
     map_ids: list[str]
 
 
-def _factory(settings: Settings) -> Any:
-    return make_sessionmaker(make_engine(settings.resolved_database_url))
-
-
 def make_area(settings: Settings, fleet: FleetKeys) -> World:
-    with session_scope(_factory(settings)) as session:
-        area = Area(
-            fleet_id=fleet.id,
-            name="block",
-            origin_lat=60.17,
-            origin_lon=24.94,
-            min_lat=60.16,
-            min_lon=24.92,
-            max_lat=60.18,
-            max_lon=24.96,
-        )
-        session.add(area)
-        session.flush()
-        version = MapVersion(
-            area_id=area.id,
-            fleet_id=fleet.id,
-            version=1,
-            active=True,
-            input_sha256="0" * 64,
-            node_source="accepted",
-            activated_at=utcnow(),
-        )
-        session.add(version)
-        session.flush()
-        return World(area.id, [version.id])
+    with session_scope(db(settings)) as session:
+        area = add_area(session, fleet.id, "block", (60.17, 24.94), (60.16, 24.92, 60.18, 24.96))
+        return World(area.id, [add_map_version(session, area).id])
 
 
-def add_map_version(settings: Settings, fleet: FleetKeys, world: World) -> None:
+def add_map_version_to(settings: Settings, world: World) -> None:
     """Version n + 1 of the area's map, made active."""
-    with session_scope(_factory(settings)) as session:
-        old = session.get(MapVersion, world.map_ids[-1])
-        assert old is not None
-        old.active = False
-        session.flush()
-        version = MapVersion(
-            area_id=world.area_id,
-            fleet_id=fleet.id,
-            version=old.version + 1,
-            active=True,
-            input_sha256="1" * 64,
-            node_source="accepted",
-            activated_at=utcnow(),
-        )
-        session.add(version)
-        session.flush()
-        world.map_ids.append(version.id)
+    next_map_version(settings, world.map_ids)
 
 
 def make_model(
@@ -97,13 +55,7 @@ def make_model(
     files: dict[str, Any] = {}
     if onnx is not None:
         key = f"test-models/{world.area_id}/{kind}-{version}.onnx"
-        storage_from_settings(settings).put_bytes(key, onnx)
-        files["model.onnx"] = {
-            "storage_key": key,
-            "sha256": "f" * 64,
-            "size_bytes": len(onnx),
-            "media_type": "application/octet-stream",
-        }
+        files["model.onnx"] = file_entry(settings, key, onnx)
     metric = "pos_median_m" if kind == "localizer" else "ade_m"
     evaluation = None
     if score is not None:
@@ -113,7 +65,7 @@ def make_model(
             "active": None if beside is None else {metric: beside_score},
             "active_model_id": beside,
         }
-    with session_scope(_factory(settings)) as session:
+    with session_scope(db(settings)) as session:
         model = ModelVersion(
             fleet_id=fleet.id,
             area_id=world.area_id,
@@ -296,7 +248,7 @@ def test_stale_after_a_new_map_version(
     model_id = make_model(settings, fleet, world, version=1, state=ModelState.candidate)
     read = http.get(f"/v1/models/{model_id}", headers=fleet.headers("driver")).json()
     assert (read["map_version"], read["active_map_version"], read["stale"]) == (1, 1, False)
-    add_map_version(settings, fleet, world)
+    add_map_version_to(settings, world)
     read = http.get(f"/v1/models/{model_id}", headers=fleet.headers("driver")).json()
     assert (read["map_version"], read["active_map_version"], read["stale"]) == (1, 2, True)
     # Lineage is part of the read.

@@ -8,7 +8,6 @@ annotate.drive job's artifacts with its DriveAnnotation row, and the map-refined
 active map version's `labels-<drive>.npz`, so the train job's best labels are the refined ones.
 """
 
-import hashlib
 import json
 from collections.abc import Iterator
 from datetime import UTC, datetime
@@ -16,68 +15,42 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 import onnx as onnx_lib
 import pytest
 
 from app.config import Settings
-from app.db import make_engine, make_sessionmaker, migrate, session_scope
+from app.db import migrate, session_scope
 from app.main import create_app
 from app.models import (
-    Area,
     Drive,
     DriveAnnotation,
     DriveState,
     Job,
     JobArtifact,
     JobStatus,
-    MapVersion,
-    utcnow,
 )
 from app.server import serve_in_thread
-from app.storage import storage_from_settings
 from ml.data.record import read_manifest
 from ml.roadmap.mapjson import road_map_from_json
-from tests.app.serving_world import Served, served  # noqa: F401  (the session fixture)
+from tests.app.serving_world import (
+    Served,
+    add_map_version,
+    area_around,
+    db,
+)
+from tests.app.serving_world import file_entry as _entry
 from tests.conftest import CAMERA, FleetKeys, new_fleet
 from tests.jobs_helpers import fast_settings, make_worker, wait_for
 
 pytestmark = pytest.mark.slow
 
 
-def _entry(settings: Settings, key: str, data: bytes, media_type: str) -> dict[str, Any]:
-    storage_from_settings(settings).put_bytes(key, data)
-    return {
-        "storage_key": key,
-        "sha256": hashlib.sha256(data).hexdigest(),
-        "size_bytes": len(data),
-        "media_type": media_type,
-    }
-
-
 def store_area(settings: Settings, fleet: FleetKeys, prepared: Path) -> str:
     """The prepared drives and map as a fleet's annotated drives and active map version."""
     doc = json.loads((prepared / "map.json").read_text())
     road_map, frame = road_map_from_json(doc)
-    factory = make_sessionmaker(make_engine(settings.resolved_database_url))
-    with session_scope(factory) as session:
-        xy = np.concatenate([road_map.samples(s)[1] for s in road_map.segments])
-        lat, lon = frame.to_wgs84(
-            np.array([xy[:, 0].min() - 200, xy[:, 0].max() + 200]),
-            np.array([xy[:, 1].min() - 200, xy[:, 1].max() + 200]),
-        )
-        area = Area(
-            fleet_id=fleet.id,
-            name="town",
-            origin_lat=frame.origin_lat_deg,
-            origin_lon=frame.origin_lon_deg,
-            min_lat=float(lat[0]),
-            min_lon=float(lon[0]),
-            max_lat=float(lat[1]),
-            max_lon=float(lon[1]),
-        )
-        session.add(area)
-        session.flush()
+    with session_scope(db(settings)) as session:
+        area = area_around(session, fleet.id, road_map, frame)
         files = {
             "map.json": _entry(
                 settings, f"t/{area.id}/map.json", json.dumps(doc).encode(), "application/json"
@@ -142,19 +115,7 @@ def store_area(settings: Settings, fleet: FleetKeys, prepared: Path) -> str:
                 "frames_refined": 100,
             }
             drive_ids.append(drive.id)
-        session.add(
-            MapVersion(
-                area_id=area.id,
-                fleet_id=fleet.id,
-                version=1,
-                active=True,
-                input_sha256="0" * 64,
-                node_source="accepted",
-                files=files,
-                drive_ids=drive_ids,
-                activated_at=utcnow(),
-            )
-        )
+        add_map_version(session, area, 1, files, drive_ids)
         return area.id
 
 
@@ -231,7 +192,7 @@ def _settled(http: httpx.Client, keys: FleetKeys, model_id: str) -> dict[str, An
 
 def test_retrain_evaluate_promote_through_the_api(
     stack: tuple[httpx.Client, FleetKeys, Settings],
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> None:
     http, keys, settings = stack
     area_id = store_area(settings, keys, served.prepared)
@@ -272,7 +233,7 @@ def test_retrain_evaluate_promote_through_the_api(
 
 def test_bad_task_options_fail_the_model(
     stack: tuple[httpx.Client, FleetKeys, Settings],
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> None:
     http, keys, settings = stack
     area_id = store_area(settings, keys, served.prepared)

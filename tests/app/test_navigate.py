@@ -2,32 +2,27 @@
 trajectory with speed and steering, past frames from the request or from the session, and
 clear 4xx for unknown nodes, missing history and wrong roles."""
 
+import json
 import uuid
 from typing import Any
 
 import httpx
+import networkx as nx
 import numpy as np
-import pytest
 
-from app.config import Settings
 from ml.data.frames import FrameStore
+from ml.roadmap.mapjson import road_map_from_json
+from ml.roadmap.routing import routing_graph
 from ml.trajectory import speed_steering_to_traj
 from tests.app.serving_world import (
     Registered,
     Served,
     frame_png,
-    register,
-    served,  # noqa: F401  (the session fixture)
 )
 from tests.conftest import FleetKeys
 
 # At 5 sampled frames/s (ml.sim.prepared.training_frames, past offsets 0.6, 1.2, 2.0 s).
 PAST_BACK = (3, 6, 10)
-
-
-@pytest.fixture
-def reg(settings: Settings, fleet: FleetKeys, served: Served) -> Registered:  # noqa: F811
-    return register(settings, fleet, served)
 
 
 def navigate(
@@ -57,7 +52,7 @@ def _first_guided(
     http: httpx.Client,
     fleet: FleetKeys,
     reg: Registered,
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> dict[str, Any]:
     """The first (frame, node) the models localize and route: a 7 s trajectory back."""
     store = FrameStore(served.seen_frames)
@@ -69,7 +64,7 @@ def _first_guided(
             if r.status_code == 200:
                 return dict(r.json())
             assert r.status_code == 422, r.text
-            assert r.json()["code"] in {"not_localized", "no_route"}
+            assert r.json()["code"] in {"not_localized", "not_on_a_road", "destination_unreachable"}
             if r.json()["code"] == "not_localized":
                 break  # the frame, not the node: try the next frame
     raise AssertionError(f"no frame was guided: {seen}")
@@ -79,7 +74,7 @@ def test_navigate_gives_route_and_trajectory(
     http: httpx.Client,
     fleet: FleetKeys,
     reg: Registered,
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> None:
     body = _first_guided(http, fleet, reg, served)
     assert body["localization"]["localized"] and body["past_frames"] == "request"
@@ -106,7 +101,7 @@ def test_past_frames_from_the_session(
     http: httpx.Client,
     fleet: FleetKeys,
     reg: Registered,
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> None:
     store = FrameStore(served.seen_frames)
     node = served.nodes[0]
@@ -133,7 +128,11 @@ def test_past_frames_from_the_session(
                 assert r.json()["localization"]["frames_in_session"] > 10
                 return
             # The session keeps up: history is never what is missing now.
-            assert r.json()["code"] in {"not_localized", "no_route"}, r.text
+            assert r.json()["code"] in {
+                "not_localized",
+                "not_on_a_road",
+                "destination_unreachable",
+            }, r.text
             if r.json()["code"] == "not_localized":
                 break
     raise AssertionError(f"no frame was guided from the session: {outcomes}")
@@ -144,7 +143,7 @@ def test_navigate_refusals(
     fleet: FleetKeys,
     other_fleet: FleetKeys,
     reg: Registered,
-    served: Served,  # noqa: F811
+    served: Served,
 ) -> None:
     store = FrameStore(served.seen_frames)
     node = served.nodes[0]
@@ -182,3 +181,49 @@ def test_navigate_refusals(
     assert navigate(http, fleet, reg.area_id, store, 20, node, role="device").status_code == 403
     r = navigate(http, other_fleet, reg.area_id, store, 20, node)
     assert r.status_code == 404 and r.json()["code"] == "area_not_found"
+
+
+def test_unreachable_destinations_are_a_clear_422(
+    http: httpx.Client,
+    fleet: FleetKeys,
+    reg: Registered,
+    served: Served,
+) -> None:
+    """A node no mapped road enters, and a node behind the car on the directed road graph
+    (its road's successors never lead there), answer 422 destination_unreachable naming the
+    node, never a 500 or a made-up route."""
+    doc = json.loads((served.prepared / "map.json").read_text())
+    road_map, _ = road_map_from_json(doc)
+    graph = routing_graph(road_map)
+    entered = {r["to_node"] for r in doc["roads"]}
+    nowhere = sorted(set(served.nodes) - entered)[0]
+    store = FrameStore(served.seen_frames)
+    behind_checked = False
+    for i in range(max(PAST_BACK), len(store), 7):
+        for node in sorted(entered):
+            r = navigate(http, fleet, reg.area_id, store, i, node)
+            if r.status_code == 200:
+                break
+        else:
+            continue
+        refused = navigate(http, fleet, reg.area_id, store, i, nowhere)
+        assert refused.status_code == 422, refused.text
+        problem = refused.json()
+        assert (problem["code"], problem["field"]) == ("destination_unreachable", "destination")
+        assert nowhere in problem["detail"] and problem["fix"]
+        # The route starts on the car's segment: nodes whose roads it never reaches.
+        start = next(s for s in road_map.segments if str(s) == r.json()["route"]["segments"][0])
+        ahead = {start, *nx.descendants(graph, start)}
+        behind = sorted(
+            n for n in entered if not any(getattr(s, "to_node", None) == n for s in ahead)
+        )
+        if not behind:
+            continue
+        refused = navigate(http, fleet, reg.area_id, store, i, behind[0])
+        assert refused.status_code == 422, refused.text
+        problem = refused.json()
+        assert (problem["code"], problem["field"]) == ("destination_unreachable", "destination")
+        assert "cannot be reached" in problem["detail"] and behind[0] in problem["detail"]
+        behind_checked = True
+        break
+    assert behind_checked, "no guided frame had a mapped node behind it"
