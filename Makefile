@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench clean
+.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench load clean
 
 venv: $(STAMP)
 
@@ -54,6 +54,11 @@ serve: venv
 
 bench: venv
 	$(BIN)/python bench/ingest.py
+
+# Load (issue 19 part 5): 20 phones uploading beside apps, drivers and admins polling; p50/p99
+# per request kind idle vs loaded, errors, lost/duplicated jobs -> bench/results/load.json.
+load: venv
+	$(BIN)/python bench/load.py $(LOAD_ARGS)
 
 clean:
 	rm -rf var .pytest_cache .mypy_cache .ruff_cache
