@@ -21,7 +21,18 @@ from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers
 from app.jobs import JobQueue, make_celery
 from app.request_guard import ControlCharacterGuard
-from app.routes import areas, drives, health, jobs, keys, localize, models, navigate, uploads
+from app.routes import (
+    areas,
+    drives,
+    health,
+    jobs,
+    keys,
+    localize,
+    models,
+    navigate,
+    stream,
+    uploads,
+)
 from app.runtime import MapCache
 from app.runtime.models import ModelCache
 from app.runtime.service import Runtime
@@ -126,7 +137,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_headers=["*"],
             expose_headers=TUS_EXPOSED_HEADERS,
         )
-    for module in (health, keys, drives, uploads, jobs, areas, models, localize, navigate):
+    for module in (health, keys, drives, uploads, jobs, areas, models, localize, navigate, stream):
         app.include_router(module.router)
     install_problem_openapi(app, iter_api_routes(app.routes))
     return app
