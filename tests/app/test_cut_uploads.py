@@ -21,7 +21,7 @@ import sys
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from urllib.parse import urlparse
@@ -226,22 +226,40 @@ def blob_root(settings: Settings) -> Path:
     return Path(url2pathname(urlparse(settings.resolved_storage_url).path))
 
 
-def check_uploads_complete(
+@dataclass
+class UploadCheck:
+    """What the uploads ended as: counted, so bench/harden.py can report the figures."""
+
+    resumed_ok: int = 0
+    incomplete: list[str] = field(default_factory=list)
+    sha_mismatch: list[str] = field(default_factory=list)
+
+
+def check_uploads(
     http: httpx.Client, keys: FleetKeys, sources: list[Source], outcomes: list[Outcome]
-) -> None:
-    """Every upload complete; the drive holds exactly the source's bytes."""
+) -> UploadCheck:
+    """Every upload complete, with the source's bytes, and each drive holds exactly them."""
+    check = UploadCheck()
     for source, outcome in zip(sources, outcomes, strict=True):
         upload_id = outcome.url.rstrip("/").rsplit("/", 1)[-1]
         upload = http.get(f"/v1/uploads/{upload_id}", headers=keys.headers()).json()
-        assert upload["state"] == "complete", (source.path.name, upload)
         size = source.path.stat().st_size
-        assert upload["offset_bytes"] == upload["length_bytes"] == size
-        assert upload["sha256"] == source.sha256
+        if upload["state"] != "complete" or not (
+            upload["offset_bytes"] == upload["length_bytes"] == size
+        ):
+            check.incomplete.append(f"{source.path.name}: {upload}")
+        elif upload["sha256"] != source.sha256:
+            check.sha_mismatch.append(source.path.name)
+        else:
+            check.resumed_ok += 1
     for drive_id in {s.drive_id for s in sources}:
         drive = http.get(f"/v1/drives/{drive_id}", headers=keys.headers()).json()
         want = sorted((s.kind, s.sha256) for s in sources if s.drive_id == drive_id)
-        assert sorted((f["kind"], f["sha256"]) for f in drive["files"]) == want
-        assert drive["state"] == "uploaded", drive
+        if sorted((f["kind"], f["sha256"]) for f in drive["files"]) != want:
+            check.sha_mismatch.append(f"drive {drive_id}: {drive['files']}")
+        if drive["state"] != "uploaded":
+            check.incomplete.append(f"drive {drive_id}: {drive['state']}")
+    return check
 
 
 def expire_and_sweep(settings: Settings) -> int:
@@ -258,29 +276,51 @@ def expire_and_sweep(settings: Settings) -> int:
     return swept
 
 
-def check_nothing_left_over(settings: Settings, sources: list[Source]) -> None:
-    """No partial or lock file, no unfinished upload, and blobs == what drives reference."""
-    leftovers = [p for p in settings.resolved_upload_dir.rglob("*") if p.is_file()]
-    assert leftovers == [], leftovers
+def leftover_objects(settings: Settings, sources: list[Source]) -> list[str]:
+    """Partial or lock files, unfinished uploads, blobs no drive references (or references
+    without a blob), and sources not stored byte for byte: each one named."""
+    leftovers = [f"partial {p}" for p in settings.resolved_upload_dir.rglob("*") if p.is_file()]
     factory = make_sessionmaker(make_engine(settings.resolved_database_url))
     with session_scope(factory) as session:
         receiving = session.scalars(
             select(Upload.id).where(Upload.state == UploadState.receiving.value)
         ).all()
-        assert receiving == []
+        leftovers += [f"unfinished upload {u}" for u in receiving]
         rows = {b.sha256: b.storage_key for b in session.scalars(select(Blob))}
         used = set(session.scalars(select(DriveFile.blob_sha256))) | {
             s for s in session.scalars(select(Drive.track_sha256)) if s is not None
         }
     factory.kw["bind"].dispose()
-    assert set(rows) == used, "blob rows no drive references"
+    leftovers += [f"blob row {sha} no drive references" for sha in set(rows) - used]
     root = blob_root(settings)
     stored = {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()}
-    assert stored == set(rows.values()), "stored files without a row, or rows without a file"
+    leftovers += [f"stored file {k} without a row" for k in stored - set(rows.values())]
+    leftovers += [f"blob row without its file {k}" for k in set(rows.values()) - stored]
     # Every source's bytes are stored once, under their hash, byte for byte.
     for source in sources:
         path = root / blob_key(source.sha256)
-        assert sha256_file(path) == source.sha256, source.path.name
+        if not path.is_file() or sha256_file(path) != source.sha256:
+            leftovers.append(f"source {source.path.name} not stored as its bytes")
+    return leftovers
+
+
+def assert_and_record(
+    record_property: Callable[[str, object], None],
+    check: UploadCheck,
+    leftovers: list[str],
+    uploads: int,
+) -> None:
+    for name, value in (
+        ("uploads", uploads),
+        ("resumed_ok", check.resumed_ok),
+        ("sha_mismatch", len(check.sha_mismatch)),
+        ("incomplete", len(check.incomplete)),
+        ("orphans", len(leftovers)),
+    ):
+        record_property(name, value)
+    assert check.incomplete == [] and check.sha_mismatch == [], check
+    assert check.resumed_ok == uploads
+    assert leftovers == [], leftovers
 
 
 @pytest.fixture
@@ -296,7 +336,9 @@ def stack(tmp_path: Path, database_factory) -> tuple[Settings, FleetKeys]:  # ty
 
 @pytest.mark.slow
 def test_fifty_uploads_survive_random_cuts(
-    stack: tuple[Settings, FleetKeys], tmp_path: Path
+    stack: tuple[Settings, FleetKeys],
+    tmp_path: Path,
+    record_property: Callable[[str, object], None],
 ) -> None:
     settings, keys = stack
     with (
@@ -325,7 +367,7 @@ def test_fifty_uploads_survive_random_cuts(
         elapsed_s = time.monotonic() - started
         failures = sum(len(o.failures) for o in outcomes)
         lost_creations = sum(o.creations - 1 for o in outcomes)
-        check_uploads_complete(http, keys, sources, outcomes)
+        check = check_uploads(http, keys, sources, outcomes)
     print(
         f"{len(sources)} uploads, {total / MIB:.1f} MiB, {cuts} cuts, {failures} failed "
         f"requests, {lost_creations} creations sent again, {elapsed_s:.1f} s"
@@ -333,7 +375,7 @@ def test_fifty_uploads_survive_random_cuts(
     # Uploads whose creation answer was lost are the only unfinished ones; the sweep frees
     # them, and then nothing is left over.
     assert expire_and_sweep(settings) <= lost_creations
-    check_nothing_left_over(settings, sources)
+    assert_and_record(record_property, check, leftover_objects(settings, sources), len(sources))
 
 
 # --------------------------------------------------------------------------- SIGKILL
@@ -409,7 +451,9 @@ class ServerProcess:
 
 @pytest.mark.slow
 def test_server_killed_mid_upload_resumes_after_restart(
-    stack: tuple[Settings, FleetKeys], tmp_path: Path
+    stack: tuple[Settings, FleetKeys],
+    tmp_path: Path,
+    record_property: Callable[[str, object], None],
 ) -> None:
     settings, keys = stack
     server = ServerProcess(settings, tmp_path / "uvicorn.log")
@@ -443,11 +487,11 @@ def test_server_killed_mid_upload_resumes_after_restart(
         assert server.kills == 6
         assert server.starts == server.kills + 1
         with httpx.Client(base_url=server.url, timeout=60) as http:
-            check_uploads_complete(http, keys, sources, outcomes)
+            check = check_uploads(http, keys, sources, outcomes)
     finally:
         server.stop()
     assert expire_and_sweep(settings) <= sum(o.creations - 1 for o in outcomes)
-    check_nothing_left_over(settings, sources)
+    assert_and_record(record_property, check, leftover_objects(settings, sources), len(sources))
 
 
 def test_sweep_frees_partials_that_no_unfinished_upload_owns(

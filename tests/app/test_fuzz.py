@@ -13,7 +13,7 @@ this file within ~3 minutes on 2 cores), larger and with fresh random cases
 """
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import httpx
@@ -136,7 +136,13 @@ CHECKS = [
     derandomize=not FUZZ_RANDOM,
     database=None,
 )
-def test_fuzzed_api(case: Case, data: st.DataObject, caller: str, world: World) -> None:
+def test_fuzzed_api(
+    case: Case,
+    data: st.DataObject,
+    caller: str,
+    world: World,
+    record_property: Callable[[str, object], None],
+) -> None:
     for name in list(case.path_parameters or {}):
         known = world.ids.get(name)
         if known and data.draw(st.booleans(), label=f"real {name}"):
@@ -147,4 +153,10 @@ def test_fuzzed_api(case: Case, data: st.DataObject, caller: str, world: World) 
     if speaks_tus and data.draw(st.booleans(), label="real Tus-Resumable"):
         case.headers["Tus-Resumable"] = TUS_VERSION
     headers = {} if caller == "none" else {"Authorization": f"Bearer {world.keys[caller]}"}
-    case.call_and_validate(base_url=world.base_url, headers=headers, checks=CHECKS)
+    # Each case's status, or what it broke, goes to the junit report bench/harden.py reads.
+    try:
+        response = case.call_and_validate(base_url=world.base_url, headers=headers, checks=CHECKS)
+    except Exception as exc:
+        record_property("violation", str(exc)[:300])
+        raise
+    record_property("status", response.status_code)

@@ -14,7 +14,7 @@ import hashlib
 import os
 import resource
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -305,10 +305,17 @@ def corpus(stack: Stack) -> dict[str, Item]:
 
 
 @pytest.mark.parametrize("name", SMALL_NAMES)
-def test_hostile_file_gets_a_clear_4xx(stack: Stack, corpus: dict[str, Item], name: str) -> None:
+def test_hostile_file_gets_a_clear_4xx(
+    stack: Stack,
+    corpus: dict[str, Item],
+    name: str,
+    record_property: Callable[[str, object], None],
+) -> None:
     item = corpus[name]
     drive_id = new_drive(stack.http, stack.keys)
     resp, url = send(stack, drive_id, item)
+    record_property("status", resp.status_code)  # bench/harden.py counts the 5xx
+    record_property("files_outside_root", len(files_outside_storage(stack)))
     body = assert_clear_problem(resp, item.expected)
     assert "root:" not in resp.text  # nothing of /etc/passwd comes back (XXE)
     assert body["detail"]
@@ -629,7 +636,9 @@ BIG_ITEMS = {
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BIG_ITEMS))
-def test_big_hostile_file_is_refused_in_bounded_memory(stack: Stack, name: str) -> None:
+def test_big_hostile_file_is_refused_in_bounded_memory(
+    stack: Stack, name: str, record_property: Callable[[str, object], None]
+) -> None:
     item = BIG_ITEMS[name]()
     drive_id = new_drive(stack.http, stack.keys)
     _reset_peak_rss()
@@ -640,6 +649,10 @@ def test_big_hostile_file_is_refused_in_bounded_memory(stack: Stack, name: str) 
     print(
         f"{name}: server RSS growth {growth_mib:.0f} MiB, children peak {children_peak_mib:.0f} MiB"
     )
+    record_property("status", resp.status_code)
+    record_property("rss_growth_mib", round(growth_mib, 1))
+    record_property("children_peak_mib", round(children_peak_mib, 1))
+    record_property("files_outside_root", len(files_outside_storage(stack)))
     assert_clear_problem(resp, item.expected)
     assert_nothing_kept(stack, drive_id, url)
     assert growth_mib < SERVER_RSS_GROWTH_MIB
