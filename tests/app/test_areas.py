@@ -181,7 +181,7 @@ def _build(http: httpx.Client, keys: FleetKeys, area_id: str) -> dict[str, Any]:
 
     try:
         return wait_for(finished, 120, 0.3, "map.build to finish")
-    except AssertionError:
+    except TimeoutError:
         job = http.get(f"/v1/jobs/{job_id}", headers=keys.headers("admin")).json()
         raise AssertionError(f"map.build did not finish: {job}") from None
 

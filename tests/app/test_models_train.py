@@ -183,7 +183,7 @@ def _settled(http: httpx.Client, keys: FleetKeys, model_id: str) -> dict[str, An
 
     try:
         return wait_for(done, 900, 1.0, f"model {model_id} to be trained and evaluated")
-    except AssertionError:
+    except TimeoutError:
         jobs = http.get("/v1/jobs", headers=keys.headers("admin")).json()["items"]
         raise AssertionError(
             f"jobs: {[(j['kind'], j['status'], j['error']) for j in jobs]}"
