@@ -73,7 +73,8 @@ class Served:
     seen_frames: Path
 
 
-def _export(run_dir: Path, first_frames: Path) -> None:
+def export_run(run_dir: Path, first_frames: Path) -> None:
+    """serving.json and model.onnx (parity-checked against torch), as the train job writes."""
     raw = infer.write_serving_spec(run_dir, first_frames)
     if raw["kind"] == "localizer":
         spec: Any = infer.localizer_spec(raw)
@@ -104,7 +105,7 @@ def build_served(root: Path) -> Served:
         )
         runs[kind] = root / kind
         train(config, runs[kind])
-        _export(runs[kind], first)
+        export_run(runs[kind], first)
     road_map, _ = road_map_from_json(json.loads((root / "prepared" / "map.json").read_text()))
     test = next(r.frames_dir for r in records if r.split == "test")
     return Served(root / "prepared", runs, test, sorted(road_map.nodes.ids()), first)

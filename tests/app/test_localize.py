@@ -4,6 +4,7 @@ sessions smoothed across two API workers through a real Redis, bad frames, roles
 
 import io
 import json
+import math
 import struct
 import uuid
 import zlib
@@ -22,13 +23,19 @@ from app.models import ModelState, ModelVersion
 from app.server import serve_in_thread
 from ml import infer
 from ml.data.frames import FrameStore
+from ml.geo import heading_rad_to_bearing_deg
+from ml.roadmap.mapjson import road_map_from_json
+from ml.train import TrainConfig, train
 from tests.app.serving_world import (
     Registered,
     Served,
+    copy_tree,
     direct_localizer,
+    export_run,
     first_localized_frame,
     frame_png,
     new_map_version,
+    register,
 )
 from tests.conftest import FleetKeys
 
@@ -279,3 +286,152 @@ def test_openapi_documents_the_guidance_and_model_routes() -> None:
     for name in ("TrainRequest", "TrainQueued", "ModelVersionRead", "PromoteIn", "HeadlineRead"):
         assert name in schemas
     assert "202" in paths["/v1/areas/{area_id}/train"]["post"]["responses"]
+
+
+POSENET_OPTIONS = {"method": "posenet15", "posenet_width": 8, "posenet_hidden": 64}
+
+
+@pytest.fixture(scope="module")
+def posenet_run(tmp_path_factory: pytest.TempPathFactory, served: Served) -> Path:
+    """A PoseNet 2015 localizer trained for a few steps on the served world, exported as the
+    train job exports it (serving.json, ONNX checked against torch)."""
+    run = tmp_path_factory.mktemp("posenet") / "run"
+    manifest = served.prepared / "manifest.json"
+    config = TrainConfig(
+        task="localizer",
+        task_options={**POSENET_OPTIONS, "manifest": str(manifest)},
+        steps=4,
+        batch_size=8,
+        log_every=0,
+    )
+    train(config, run)
+    export_run(run, served.seen_frames)
+    return run
+
+
+def test_a_posenet_localizer_serves_its_regression(
+    http: httpx.Client,
+    settings: Settings,
+    fleet: FleetKeys,
+    served: Served,
+    posenet_run: Path,
+) -> None:
+    """A regression localizer (no dot map) serves: the position and heading are the net's
+    regressed pose (decoded as its trainer decodes it, ml.nets.posenet), projected onto the
+    map like any frame's estimate; the confidence is exp(-d / 10 m), d its distance to the
+    nearest road; a session asking for Ours4 is smoothed with Ours3 (Ours4 reads dot maps)."""
+    import torch
+
+    from ml.nets.posenet import decode_pose
+    from ml.roadmap.project import MapProjector, ProjectConfig
+    from ml.tasks.localizer import grid_pose_norm
+
+    spec = infer.read_serving_spec(posenet_run)
+    assert spec["method"] == "posenet15"
+    reg = register(
+        settings,
+        fleet,
+        served,
+        runs={"localizer": posenet_run},
+        config_names={"localizer": "posenet15"},
+    )
+    model, road_map, _ = direct_localizer(served, posenet_run)
+    module = infer.load_module(posenet_run)
+    norm = grid_pose_norm(model.grid)
+    roads = MapProjector.build(road_map, ProjectConfig(max_dist_m=math.inf))
+    projector = infer.smoothing_projector(road_map)
+    store = FrameStore(served.seen_frames)
+    outcomes = set()
+    for i in range(0, len(store), 40):
+        rgb = np.asarray(store[i][0])
+        with torch.inference_mode():
+            out = module(torch.from_numpy(infer.prepare_rgb(rgb, model.spec.rgb_size_px)))
+        xy, heading = decode_pose(out, norm)
+        x_m, y_m, heading_rad = float(xy[0, 0]), float(xy[0, 1]), float(heading[0])
+        r = post_frame(http, fleet, reg.area_id, frame_png(store, i))
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["model"]["config_name"] == "posenet15"
+        dist_m = float(roads.project([[x_m, y_m]]).dist_m[0])
+        assert body["confidence"] == pytest.approx(math.exp(-dist_m / 10.0), abs=1e-3)
+        want = infer.smooth_history(
+            [infer.Observation(0.0, x_m, y_m, heading_rad)], road_map, projector
+        )
+        assert body["localized"] == want.valid
+        outcomes.add(body["localized"])
+        if not want.valid:
+            assert body["reason"] == "off_map"
+            continue
+        pos = body["position"]
+        assert (pos["x_m"], pos["y_m"]) == pytest.approx((want.x_m, want.y_m), abs=0.05)
+        bearing = float(heading_rad_to_bearing_deg(want.heading_rad))
+        assert body["heading_deg"] == pytest.approx(bearing, abs=0.05)
+    session = uuid.uuid4().hex
+    for k in range(2):
+        png = frame_png(store, k * 5)
+        r = post_frame(http, fleet, reg.area_id, png, session=session, t_s=k, smoothing="ours4")
+        assert r.status_code == 200, r.text
+        assert (r.json()["smoothing"], r.json()["frames_in_session"]) == ("ours3", k + 1)
+    assert outcomes, "no frame was posted"
+
+
+def _pin_output(run: Path, x_m: float, y_m: float, heading_rad: float) -> None:
+    """Make the run's PoseNet regress (x_m, y_m, heading_rad) for every frame: its output
+    layer's weights zero, its bias that pose in the net's normalised units."""
+    import torch
+
+    from ml.tasks.localizer import LocalizerTask
+    from ml.train import CHECKPOINT, CONFIG
+
+    # The trainer's own normalisation (ml.tasks.localizer.grid_pose_norm), not the server's.
+    task = LocalizerTask.from_options(json.loads((run / CONFIG).read_text())["task_options"])
+    norm = task.pose_norm
+    state = torch.load(run / CHECKPOINT, map_location="cpu", weights_only=True)
+    state["model"]["out.weight"].zero_()
+    pose = [
+        (x_m - norm.centre_x_m) / norm.half_extent_m,
+        (y_m - norm.centre_y_m) / norm.half_extent_m,
+        math.cos(heading_rad),
+        math.sin(heading_rad),
+    ]
+    state["model"]["out.bias"].copy_(torch.tensor(pose))
+    torch.save(state, run / CHECKPOINT)
+
+
+def test_a_posenet_on_a_road_is_localized_there(
+    http: httpx.Client,
+    settings: Settings,
+    fleet: FleetKeys,
+    served: Served,
+    posenet_run: Path,
+    tmp_path: Path,
+) -> None:
+    """The PoseNet pinned to regress a pose on a road (mid-way along a segment, heading along
+    it): every frame is localized there, on that segment, with that heading, confidence 1."""
+    road_map, frame = road_map_from_json(json.loads((served.prepared / "map.json").read_text()))
+    seg_id = sorted(road_map.segments, key=str)[0]
+    seg = road_map.segments[seg_id]
+    x_m, y_m = (float(v) for v in seg.xy_m(seg.length_m / 2))
+    tx, ty = (float(v) for v in seg.tangent(seg.length_m / 2))
+    heading_rad = math.atan2(ty, tx)
+    pinned = copy_tree(posenet_run, tmp_path / "pinned")
+    _pin_output(pinned, x_m, y_m, heading_rad)
+    export_run(pinned, served.seen_frames)
+    reg = register(
+        settings, fleet, served, runs={"localizer": pinned}, config_names={"localizer": "posenet17"}
+    )
+    store = FrameStore(served.seen_frames)
+    for i in (0, len(store) // 2):
+        body = post_frame(http, fleet, reg.area_id, frame_png(store, i)).json()
+        assert body["localized"] and body["segment"] == str(seg_id), body
+        assert (body["position"]["x_m"], body["position"]["y_m"]) == pytest.approx(
+            (x_m, y_m), abs=0.05
+        )
+        lat, lon = frame.to_wgs84(x_m, y_m)
+        assert (body["position"]["lat"], body["position"]["lon"]) == pytest.approx(
+            (float(lat), float(lon)), abs=1e-6
+        )
+        bearing = float(heading_rad_to_bearing_deg(heading_rad))
+        assert body["heading_deg"] == pytest.approx(bearing, abs=0.5)
+        assert body["dist_along_m"] == pytest.approx(seg.length_m / 2, abs=0.5)
+        assert body["confidence"] == pytest.approx(1.0, abs=1e-3)
