@@ -1,19 +1,24 @@
 """`navloc map ...`: road map tools for an admin (issue 18).
 
-`navloc map score` checks a map against a truth graph (OSM, a survey, the benchmark's ground
-truth) with the GEO / TOPO scores of ml.roadmap.score.
+`navloc map build` builds an area map from a folder of GPS files (the product's build,
+ml.roadmap.build.build_area_map, through ml.roadmap.trace_folder), with or without the
+intersections; `navloc map score` checks a map against a truth graph (OSM, a survey, the
+benchmark's ground truth) with the GEO / TOPO scores of ml.roadmap.score.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-map_app = typer.Typer(help="Road maps: score a map against a truth graph.")
+map_app = typer.Typer(help="Road maps: build one from GPS files, score one against a truth graph.")
 console = Console()
 
 
@@ -103,3 +108,108 @@ def score(
     if plot is not None:
         plot_score(result, plot, trace_xy or (), title=map_path.name)
         console.print(f"plot: {plot}")
+
+
+@map_app.command("build")
+def build(
+    traces: Annotated[
+        Path,
+        typer.Option(
+            exists=True,
+            help="Folder of GPS files (subfolders too), one trip each: GPX, NMEA, GPSLogger "
+            "CSV, CSV, GeoJSON, geotagged JPEG or GoPro MP4; or x y t files with --format xyt.",
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            dir_okay=False,
+            help="The map's GeoJSON: one LineString per road (a two-way road once, its "
+            "directed segments named in the feature's 'roads').",
+        ),
+    ],
+    nodes_path: Annotated[
+        Path | None,
+        typer.Option(
+            "--nodes",
+            exists=True,
+            dir_okay=False,
+            help="Intersections to build between: GeoJSON Points (WGS84) with an optional "
+            "radius_m (default 25) and node_id. Without it the build proposes them.",
+        ),
+    ] = None,
+    fmt: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            help="Format of every file: auto (sniffed from content, MP4 by name), one of the "
+            "upload formats, or xyt (mapconstruction 'x y t' trips; needs --crs).",
+        ),
+    ] = "auto",
+    crs: Annotated[
+        str | None,
+        typer.Option(help="Projected CRS (metres) of x y t files, e.g. EPSG:32616."),
+    ] = None,
+    keep: Annotated[
+        Path | None,
+        typer.Option(
+            file_okay=False,
+            help="Keep the whole build here (map.json for the nets, map.png, result.json).",
+        ),
+    ] = None,
+    skip_unreadable: Annotated[
+        bool, typer.Option(help="Warn about files that are not GPS and build without them.")
+    ] = False,
+) -> None:
+    """Build an area map from a folder of GPS files, with no intersection list needed."""
+    from ml.roadmap.build import MAP_GEOJSON, AreaMapError, AreaMapResult
+    from ml.roadmap.trace_folder import (
+        TraceFolderError,
+        area_for_tracks,
+        build_folder_map,
+        read_nodes_file,
+        read_trace_folder,
+    )
+
+    option = {"traces": "--traces", "format": "--format", "crs": "--crs", "nodes": "--nodes"}
+    columns = (TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=False) as bar:
+        reading = bar.add_task("reading traces", total=None)
+
+        def on_file(done: int, total: int, name: str, problem: str | None) -> None:
+            bar.update(reading, completed=done, total=total, description=f"reading {name}")
+            if problem is not None:
+                console.print(f"[yellow]skipped {name}: {problem}[/yellow]")
+
+        try:
+            files = read_trace_folder(traces, fmt, crs, skip_unreadable, on_file)
+            area = area_for_tracks([f.track for f in files])
+            given = read_nodes_file(nodes_path, area.frame) if nodes_path is not None else None
+        except TraceFolderError as exc:
+            raise typer.BadParameter(
+                f"{exc.problem}. {exc.fix}", param_hint=option.get(exc.field, exc.field)
+            ) from None
+        bar.update(reading, description=f"read {len(files)} traces")
+        building = bar.add_task("building", total=1.0)
+
+        def on_progress(fraction: float, message: str) -> None:
+            bar.update(building, completed=fraction, description=message)
+
+        work = keep or Path(tempfile.mkdtemp(prefix="navloc_map_"))
+        try:
+            out_dir = build_folder_map(files, area, given, work, progress=on_progress)
+        except AreaMapError as exc:
+            console.print(f"[red]no map: {exc}[/red]")
+            raise typer.Exit(1) from None
+    result = AreaMapResult.load(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(out_dir / MAP_GEOJSON, out)
+    if keep is None:
+        shutil.rmtree(work, ignore_errors=True)
+    st = result.stats
+    source = "given" if result.node_source == "accepted" else "proposed"
+    console.print(
+        f"{len(files)} traces, {st['track_km']} km -> {st['nodes']} nodes ({source}), "
+        f"{st['roads']} directed roads ({st['road_km']} km), {st['turns']} turns"
+    )
+    console.print(f"map: {out}" + (f"; build kept in {keep}" if keep is not None else ""))
