@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench load clean
+.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench bench-map-real load clean
 
 venv: $(STAMP)
 
@@ -59,6 +59,11 @@ bench: venv
 # per request kind idle vs loaded, errors, lost/duplicated jobs -> bench/results/load.json.
 load: venv
 	$(BIN)/python bench/load.py $(LOAD_ARGS)
+
+# Maps from GPS, data sets x builders (issue 18) -> bench/results/map_real.{json,md};
+# BENCH_ARGS=--quick for a smoke run. Reads ../shared/data/mapconstruction.
+bench-map-real: venv
+	$(BIN)/python bench/map_real.py $(BENCH_ARGS)
 
 clean:
 	rm -rf var .pytest_cache .mypy_cache .ruff_cache
