@@ -457,7 +457,7 @@ def test_every_caller_gets_what_the_table_says(
     assert access.ok in _declared_success(method, path), (method, path, access.ok)
 
     wrong = []
-    callers = _callers(world)
+    callers = list(_callers(world))  # counted, then called
     record_property("cells", len(callers))  # bench/harden.py sums them over the routes
     for label, caller, role, key in callers:
         want = expected_status(access, caller, role)
