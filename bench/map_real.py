@@ -224,7 +224,7 @@ def chicago(quick: bool) -> DataSet:
 def data_sets(quick: bool, only: set[str] | None) -> list[Callable[[], DataSet]]:
     """Makers, so that a data set is only loaded when it is run."""
     trips = 20 if quick else 80
-    berlin_trips = 40 if quick else 160
+    berlin_trips = 30 if quick else 100
 
     def helsinki(rate_hz: float) -> DataSet:
         town = load_town()
@@ -242,14 +242,15 @@ def data_sets(quick: bool, only: set[str] | None) -> list[Callable[[], DataSet]]
         cfg = TraceSimConfig(trips=berlin_trips, rate_hz=rate_hz, seed=SEED, min_trip_m=500.0)
         return simulated(f"berlin_{rate_hz:g}hz", berlin_truth(), to_lonlat, to_xy, cfg)
 
+    # Chicago first: the headline, and the longest build; a run cut short still has it.
     makers: dict[str, Callable[[], DataSet]] = {
+        "chicago": lambda: chicago(quick),
         "helsinki_1hz": lambda: helsinki(1.0),
         "helsinki_0.2hz": lambda: helsinki(0.2),
         "grid_1hz": lambda: grid(1.0),
         "grid_0.2hz": lambda: grid(0.2),
         "berlin_1hz": lambda: berlin(1.0),
         "berlin_0.1hz": lambda: berlin(0.1),
-        "chicago": lambda: chicago(quick),
     }
     return [m for n, m in makers.items() if only is None or n in only]
 
@@ -279,21 +280,17 @@ def navloc(
     area = area_for_tracks(ds.tracks)
     if work.exists():
         shutil.rmtree(work)  # build_area_map reuses a finished build: time a fresh one
-    t0 = time.perf_counter()
     out = build_folder_map(files, area, given, work)
-    build_s = time.perf_counter() - t0
     doc = json.loads((out / "map.geojson").read_text())
     lines = []
     for f in doc["features"]:
         c = np.asarray(f["geometry"]["coordinates"], dtype=np.float64)
         lines.append(np.stack(ds.to_xy(c[:, 0], c[:, 1]), axis=1))
-    return lines, build_s
+    return lines
 
 
-def skeleton(ds: DataSet) -> tuple[list[FloatArray], float]:
-    t0 = time.perf_counter()
-    lines = skeleton_lines_m(ds.traces_xy_m)
-    return lines, time.perf_counter() - t0
+def skeleton(ds: DataSet) -> list[FloatArray]:
+    return skeleton_lines_m(ds.traces_xy_m)
 
 
 # --------------------------------------------------------------------------- scoring
@@ -317,20 +314,64 @@ def scored(ds: DataSet, lines: list[FloatArray], config: ScoreConfig) -> dict[st
 
 def run_builder(ds: DataSet, builder: str, config: ScoreConfig, console: Console) -> dict[str, Any]:
     work = CACHE / "builds" / f"{ds.name}_{builder}"
+    given = truth_junctions(ds, config) if builder == "navloc_given" else None
+    # Wall time on a shared machine counts the neighbours' load; the process's CPU time beside
+    # it is what the build itself spent (all its threads).
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     try:
-        if builder == "skeleton":
-            lines, build_s = skeleton(ds)
-        elif builder == "navloc_given":
-            lines, build_s = navloc(ds, truth_junctions(ds, config), work)
-        else:
-            lines, build_s = navloc(ds, None, work)
+        lines = skeleton(ds) if builder == "skeleton" else navloc(ds, given, work)
     except ValueError as exc:  # a build that fails is a row of the table, not a crash
         console.print(f"[red]{ds.name} / {builder}: FAILED: {exc}[/red]")
-        return {"failed": str(exc)}
-    return {**scored(ds, lines, config), "build_s": round(build_s, 2), "lines": len(lines)}
+        # No map scores as an empty one: nothing drawn, nothing found.
+        zero = dict.fromkeys(("geo_p", "geo_r", "geo_f1", "topo_p", "topo_r", "topo_f1"), 0.0)
+        return {**zero, "build_s": None, "build_cpu_s": None, "failed": str(exc)}
+    build_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
+    return {
+        **scored(ds, lines, config),
+        "build_s": round(build_s, 2),
+        "build_cpu_s": round(cpu_s, 2),
+        "lines": len(lines),
+    }
 
 
 # --------------------------------------------------------------------------- report
+
+# Issue 18's targets for navloc with proposed nodes: (GEO F1, TOPO F1, build s or None).
+TARGETS: dict[str, tuple[float, float, float | None]] = {
+    "chicago": (0.85, 0.75, 30.0),
+    "helsinki_1hz": (0.95, 0.90, None),
+    "grid_1hz": (0.95, 0.90, None),
+    "helsinki_0.2hz": (0.90, 0.80, None),
+    "grid_0.2hz": (0.90, 0.80, None),
+}
+
+
+def verdicts(datasets: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per data set: navloc_proposed against its target and against the skeleton floor."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, ds in datasets.items():
+        b = ds["builders"]
+        ours, floor = b.get("navloc_proposed"), b.get("skeleton")
+        if ours is None:
+            continue
+        v: dict[str, Any] = {}
+        if floor is not None:
+            v["above_floor"] = bool(
+                ours["geo_f1"] >= floor["geo_f1"] and ours["topo_f1"] >= floor["topo_f1"]
+            )
+        if name in TARGETS:
+            geo, topo, secs = TARGETS[name]
+            met = ours["geo_f1"] >= geo and ours["topo_f1"] >= topo
+            if secs is not None:
+                # CPU seconds: the machine these run on is shared, its wall clock is not ours.
+                cpu = ours["build_cpu_s"]
+                met = met and cpu is not None and cpu <= secs
+            v["target"] = f"GEO >= {geo}, TOPO >= {topo}" + (
+                f", build <= {secs:g} CPU s" if secs else ""
+            )
+            v["target_met"] = bool(met)
+        out[name] = v
+    return out
 
 
 def _git(*args: str) -> str:
@@ -345,6 +386,7 @@ def _cell(v: Any, digits: int = 3) -> str:
 def markdown(doc: dict[str, Any]) -> str:
     meta = doc["meta"]
     dirty = " + uncommitted ml/roadmap edits" if meta["roadmap_dirty"] else ""
+    partial = "" if meta.get("complete") else " **Run not finished: data sets missing.**"
     head = "| data set | traces | builder | GEO P | GEO R | GEO F1 | TOPO P | TOPO R | TOPO F1 |"
     out = [
         "# Maps from GPS: data sets x builders (bench/map_real.py)",
@@ -353,9 +395,10 @@ def markdown(doc: dict[str, Any]) -> str:
         f"{meta['date']}, `{meta['command']}`, {meta['machine']}. Scored with ml.roadmap.score "
         "(GEO one-to-one 5 m samples within 15 m; TOPO "
         f"{meta['topo_seeds']} seeds, 300 m, 15 m), truth cut to the driven roads. build_s: "
-        "the builder's call only, on a shared machine.",
+        "the builder's call only (wall clock on a shared machine; the process's CPU seconds in "
+        f"brackets).{partial}",
         "",
-        head + " build s | map km / truth km |",
+        head + " build s (CPU s) | map km / truth km |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, ds in doc["datasets"].items():
@@ -363,12 +406,15 @@ def markdown(doc: dict[str, Any]) -> str:
         traces = f"{a['trips']} trips, {a['fixes']} fixes, {a['rate_hz']:g} Hz"
         for b, r in ds["builders"].items():
             if "failed" in r:
-                out.append(f"| {name} | {traces} | {b} | failed: {r['failed'][:80]} |||||||||")
+                out.append(
+                    f"| {name} | {traces} | {b} | no map: {r['failed'][:70]} | | 0 | | | 0 | | |"
+                )
                 continue
             out.append(
                 f"| {name} | {traces} | {b} | {_cell(r['geo_p'])} | {_cell(r['geo_r'])} | "
                 f"**{_cell(r['geo_f1'])}** | {_cell(r['topo_p'])} | {_cell(r['topo_r'])} | "
-                f"**{_cell(r['topo_f1'])}** | {_cell(r['build_s'], 1)} | "
+                f"**{_cell(r['topo_f1'])}** | {_cell(r['build_s'], 1)} "
+                f"({_cell(r['build_cpu_s'], 1)}) | "
                 f"{r['map_km']:.1f} / {r['truth_km']:.1f} |"
             )
         if name == "chicago":
@@ -378,10 +424,26 @@ def markdown(doc: dict[str, Any]) -> str:
                     f"{_cell(r['geo_r'])} | {_cell(r['geo_f1'])} | {_cell(r['topo_p'])} | "
                     f"{_cell(r['topo_r'])} | {_cell(r['topo_f1'])} | {_cell(r['build_s'], 0)} | |"
                 )
+    out += ["", "navloc with proposed nodes against issue 18's targets and the skeleton floor:", ""]
+    for name, v in doc["verdicts"].items():
+        parts = []
+        if "target" in v:
+            parts.append(f"target {v['target']}: {'met' if v['target_met'] else 'NOT met'}")
+        if "above_floor" in v:
+            parts.append("above the skeleton" if v["above_floor"] else "BELOW the skeleton")
+        out.append(f"- `{name}`: " + "; ".join(parts))
     out += ["", "Data sets:", ""]
     for name, ds in doc["datasets"].items():
         out.append(f"- `{name}`: " + ", ".join(f"{k} {v}" for k, v in ds["about"].items()))
     return "\n".join(out) + "\n"
+
+
+def write(doc: dict[str, Any], out: Path, complete: bool) -> None:
+    doc["meta"]["complete"] = complete
+    doc["verdicts"] = verdicts(doc["datasets"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1) + "\n")
+    out.with_suffix(".md").write_text(markdown(doc))
 
 
 def main() -> int:
@@ -422,13 +484,14 @@ def main() -> int:
                     console.print(
                         f"{ds.name:<15} {builder:<16} GEO {r['geo_p']:.3f}/{r['geo_r']:.3f}/"
                         f"{r['geo_f1']:.3f}  TOPO {r['topo_p']:.3f}/{r['topo_r']:.3f}/"
-                        f"{r['topo_f1']:.3f}  build {r['build_s']:.1f} s"
+                        f"{r['topo_f1']:.3f}  build {r['build_s']:.1f} s "
+                        f"({r['build_cpu_s']:.1f} CPU s)"
                     )
                 bar.advance(task)
             doc["datasets"][ds.name] = row
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(doc, indent=1) + "\n")
-    a.out.with_suffix(".md").write_text(markdown(doc))
+            # Written after every data set: a run cut short still leaves what it measured.
+            write(doc, a.out, complete=False)
+    write(doc, a.out, complete=True)
     console.print(f"wrote {a.out} and {a.out.with_suffix('.md')}")
     return 0
 

@@ -23,6 +23,7 @@ from app.cli import app
 from ml.roadmap.score import RoadGraph, ScoreConfig, score_map
 from ml.sim.graph_traces import SimTrace, TraceSimConfig, simulate_graph_traces, xyt_bytes
 from ml.sim.phone_gps import GPS_WRITERS
+from tests.conftest import SHARED_DATA
 
 runner = CliRunner()
 CRS = "EPSG:32635"
@@ -269,3 +270,21 @@ def test_bad_inputs_are_refused(trips: list[SimTrace], tmp_path: Path) -> None:
     )
     assert result.exit_code == 2
     assert "not a trace format" in _said(result.output)
+
+
+def test_a_gopro_video_is_read_from_its_telemetry(tmp_path: Path) -> None:
+    """MP4 is an upload format too (GPMF GPS). One walk makes no map: the build says why
+    (exit 1, not a refused input) after reading the video."""
+    walk = SHARED_DATA / "gopro_gpmf_walk" / "gopro_hero7_walk.mp4"
+    if not walk.is_file():
+        pytest.skip("../shared/data/gopro_gpmf_walk is not here")
+    folder = tmp_path / "videos"
+    folder.mkdir()
+    (folder / "GX010001.MP4").write_bytes(walk.read_bytes())
+    out = tmp_path / "map.geojson"
+    result = runner.invoke(app, ["map", "build", "--traces", str(folder), "--out", str(out)])
+    assert result.exit_code == 1, result.output
+    said = _said(result.output)
+    assert "read 1 traces" in said
+    assert "no map" in said and "no nodes given and none found" in said
+    assert not out.exists()
