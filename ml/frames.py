@@ -45,6 +45,7 @@ import numpy.typing as npt
 
 from ml.data.frames import FORMAT_VERSION, INDEX, META, MOTION, DecodeStats, shard_name, size_dir
 from ml.motion import MotionConfig, MotionEstimator, MotionSeries
+from ml.privacy import Box, PrivacyConfig, blur_boxes, detect_gray
 
 if TYPE_CHECKING:
     from av.video.frame import VideoFrame
@@ -69,6 +70,9 @@ class FramesConfig:
     shard_frames: int = 1024
     decode_threads: int = 0  # 0: FFmpeg picks (all cores)
     motion: MotionConfig = field(default_factory=MotionConfig)
+    # Faces and plates blurred in every stored frame (issue 19.6); None: frames kept as shot
+    # (the fleet's choice, or simulated drives, which show nobody).
+    privacy: PrivacyConfig | None = None
 
     def __post_init__(self) -> None:
         if not 0 < self.sample_fps <= 240:
@@ -86,6 +90,10 @@ class FramesConfig:
     def to_json(self) -> dict[str, object]:
         data = asdict(self)
         data["rgb_sizes_px"] = [list(s) for s in self.rgb_sizes_px]
+        # Absent rather than null when off: the keys of frames written before the option
+        # existed (and the caches built on them) stay valid.
+        if self.privacy is None:
+            del data["privacy"]
         return data
 
 
@@ -133,6 +141,23 @@ class _RingEntry:
     frame_no: int
     gray: U8Array
     stored: int = -1  # index in the gray store, once some sampled frame needed it
+    # Private boxes found in this frame, in px of a detection image of det_size_px; None
+    # when this frame was not sampled (so not searched).
+    boxes: list[Box] | None = None
+    det_size_px: tuple[int, int] = (0, 0)
+
+
+@dataclass
+class _PrivacyStats:
+    faces: int = 0
+    plates: int = 0
+    frames_with_boxes: int = 0
+    frames_searched: int = 0
+    detect_s: float = 0.0
+
+    def to_json(self, config: PrivacyConfig) -> dict[str, object]:
+        per_frame_ms = 1000 * self.detect_s / self.frames_searched if self.frames_searched else 0
+        return {**asdict(self), "detect_ms_per_frame": per_frame_ms, "config": config.to_json()}
 
 
 @dataclass
@@ -162,6 +187,7 @@ class _Pass:
     past_dt_s: list[list[float]] = field(default_factory=list)
     gray_t_s: list[float] = field(default_factory=list)
     gray_frame_no: list[int] = field(default_factory=list)
+    privacy: _PrivacyStats = field(default_factory=_PrivacyStats)
     # One reformatter per output: a fresh one per frame rebuilds the swscale context, which
     # cost 8 ms of a 720p frame's 9 ms (measured with PyAV 18).
     scalers: dict[tuple[int, int, str], VideoReformatter] = field(default_factory=dict)
@@ -243,9 +269,39 @@ class _Pass:
         while self.ring[0].t_s < entry.t_s - horizon_s:
             self.ring.popleft()
 
+    def _detect(self, frame: VideoFrame) -> tuple[list[Box], tuple[int, int]]:
+        """Private boxes of the full-resolution frame (issue 19.6), before any downscaling;
+        the luma comes from the decoder at detection size, upright like the stored frames."""
+        privacy = self.config.privacy
+        assert privacy is not None
+        scale = min(1.0, privacy.max_width_px / frame.width)
+        det_size = (max(8, round(frame.width * scale)), max(8, round(frame.height * scale)))
+        began = time.perf_counter()
+        boxes = detect_gray(self.scaled(frame, det_size, "gray"), privacy)
+        stats = self.privacy
+        stats.detect_s += time.perf_counter() - began
+        stats.frames_searched += 1
+        stats.faces += sum(b.kind == "face" for b in boxes)
+        stats.plates += sum(b.kind == "plate" for b in boxes)
+        stats.frames_with_boxes += bool(boxes)
+        return boxes, det_size
+
+    def _blurred(self, image: U8Array, boxes: list[Box], det_size: tuple[int, int]) -> U8Array:
+        privacy = self.config.privacy
+        if privacy is None or not boxes:
+            return image
+        h, w = image.shape[:2]
+        return blur_boxes(image, boxes, privacy, (w / det_size[0], h / det_size[1]))
+
     def _sample(self, frame: VideoFrame, frame_no: int, t_s: float) -> None:
+        boxes: list[Box] = []
+        det_size = (frame.width, frame.height)
+        if self.config.privacy is not None:
+            boxes, det_size = self._detect(frame)
+            # The ring's newest entry is this frame (remembered just before sampling).
+            self.ring[-1].boxes, self.ring[-1].det_size_px = boxes, det_size
         for writer, size_px in zip(self.rgb, self.config.rgb_sizes_px, strict=True):
-            writer.append(self.scaled(frame, size_px, "rgb24"))
+            writer.append(self._blurred(self.scaled(frame, size_px, "rgb24"), boxes, det_size))
         idx, dts = zip(*(self._past(t_s - o) for o in self.config.past_offsets_s), strict=True)
         self.sample_frame_no.append(frame_no)
         self.sample_t_s.append(t_s)
@@ -260,10 +316,25 @@ class _Pass:
             return -1, math.nan  # the video had not started yet
         if entry.stored < 0:
             assert self.gray is not None
-            entry.stored = self.gray.append(entry.gray)
+            entry.stored = self.gray.append(self._private_gray(entry))
             self.gray_t_s.append(entry.t_s)
             self.gray_frame_no.append(entry.frame_no)
         return entry.stored, entry.t_s - target_s
+
+    def _private_gray(self, entry: _RingEntry) -> U8Array:
+        """The past frame as stored: blurred with its own boxes when it was sampled, else
+        with those of the sampled frames within one grid period of it (past offsets lie on
+        the sampling grid, so this is the rare frame next to a gap or jitter)."""
+        if self.config.privacy is None:
+            return entry.gray
+        if entry.boxes is not None:
+            return self._blurred(entry.gray, entry.boxes, entry.det_size_px)
+        period_s = 1.0 / self.config.sample_fps
+        out = entry.gray
+        for other in self.ring:
+            if other.boxes and abs(other.t_s - entry.t_s) <= period_s:
+                out = self._blurred(out, other.boxes, other.det_size_px)
+        return out
 
 
 ProgressCallback = Callable[[int, float], None]
@@ -294,8 +365,8 @@ def extract_frames(
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        stats, motion = _decode(config, video, start_s, tmp, on_progress)
-        _write_meta(tmp, config, key, start_s, stats)
+        stats, motion, privacy = _decode(config, video, start_s, tmp, on_progress)
+        _write_meta(tmp, config, key, start_s, stats, privacy)
         motion.save(tmp / MOTION)
         _replace_dir(tmp, out_dir)
     except BaseException:
@@ -310,7 +381,7 @@ def _decode(
     start_s: float,
     tmp: Path,
     on_progress: ProgressCallback | None,
-) -> tuple[DecodeStats, MotionSeries]:
+) -> tuple[DecodeStats, MotionSeries, dict[str, object] | None]:
     import av
 
     began = time.perf_counter()
@@ -354,7 +425,8 @@ def _decode(
         wall_s=time.perf_counter() - began,
     )
     assert state.motion is not None
-    return stats, state.motion.series()
+    privacy = None if config.privacy is None else state.privacy.to_json(config.privacy)
+    return stats, state.motion.series(), privacy
 
 
 def _write_index(state: _Pass) -> None:
@@ -373,15 +445,22 @@ def _write_index(state: _Pass) -> None:
 
 
 def _write_meta(
-    tmp: Path, config: FramesConfig, key: str, start_s: float, stats: DecodeStats
+    tmp: Path,
+    config: FramesConfig,
+    key: str,
+    start_s: float,
+    stats: DecodeStats,
+    privacy: dict[str, object] | None = None,
 ) -> None:
-    meta = {
+    meta: dict[str, object] = {
         "format_version": FORMAT_VERSION,
         "key": key,
         "start_s": start_s,
         "config": config.to_json(),
         "stats": asdict(stats),
     }
+    if privacy is not None:
+        meta["privacy"] = privacy  # boxes blurred: what the drive's report shows
     # meta.json is written last inside the temp dir: a directory with it is complete.
     (tmp / META).write_text(json.dumps(meta, indent=1, allow_nan=True))
 
