@@ -194,13 +194,9 @@ def test_given_nodes_and_projected_xyt_trips(
     assert json.loads((keep / "result.json").read_text())["node_source"] == "accepted"
 
 
-@pytest.mark.xfail(
-    reason="issue 18 item 2, open at 84ddcc0: at the fixture's corner streets the two "
-    "directions of one road are fitted ~8 m apart (each lane cuts the corner its own way), "
-    "beyond ml.roadmap.export.PAIR_SEP_M, and exported as two lines",
-    strict=False,
-)
 def test_no_road_is_drawn_twice(given_build: tuple[str, dict[str, Any], Path]) -> None:
+    """One road driven both ways is one line (issue 18 item 2): at 84ddcc0 the fixture's corner
+    streets had their two directions fitted ~8 m apart and exported as two lines."""
     _, doc, _ = given_build
     assert _drawn_twice(_lines_m(doc)) == []
 
