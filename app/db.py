@@ -35,9 +35,21 @@ def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
     cur.close()
 
 
+# As many SQLite connections as the server has request threads (anyio's 40), and as many
+# again for workers' threads: with SQLAlchemy's default of 5 + 10, requests queued for a
+# connection behind uploads finalizing (each holds one through its video probe), and GETs
+# under load took seconds (bench/load.py). A SQLite connection is only an open file.
+SQLITE_POOL_SIZE = 40
+
+
 def make_engine(url: str) -> Engine:
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+        engine = create_engine(
+            url,
+            connect_args={"check_same_thread": False, "timeout": 30},
+            pool_size=SQLITE_POOL_SIZE,
+            max_overflow=SQLITE_POOL_SIZE,
+        )
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
     return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)

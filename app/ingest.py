@@ -191,7 +191,10 @@ def finalize_upload(
     track: Track | None = None
     if upload.kind == FileKind.video.value:
         media_type, info = _check_video(data_path, head, settings)
-        if drive.track_sha256 is None or drive.track_source == "gpmf":
+        # Only a video with a telemetry stream (the probe saw GPMF's bin_data) can carry GPS:
+        # a phone's MP4 then costs one sandbox child, not two (bench/load.py).
+        no_track = drive.track_sha256 is None or drive.track_source == "gpmf"
+        if no_track and info.get("has_data_stream"):
             track = _embedded_track(data_path, settings)
         if track is not None:
             info["embedded_gps"] = gps_summary(track)
