@@ -110,6 +110,13 @@ def score(
         console.print(f"plot: {plot}")
 
 
+def _holds_other_files(folder: Path | None) -> bool:
+    """A non-empty folder that is not an earlier build (those hold result.json)."""
+    if folder is None or not folder.is_dir() or not any(folder.iterdir()):
+        return False
+    return not (folder / "result.json").is_file()
+
+
 @map_app.command("build")
 def build(
     traces: Annotated[
@@ -172,6 +179,13 @@ def build(
     )
 
     option = {"traces": "--traces", "format": "--format", "crs": "--crs", "nodes": "--nodes"}
+    # The build replaces its folder: never one that holds something other than a build.
+    if _holds_other_files(keep):
+        raise typer.BadParameter(
+            f"{keep} holds files that are not a map build; the build would replace them. "
+            "Pass a new or empty folder (or an earlier build's).",
+            param_hint="--keep",
+        )
     columns = (TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console, transient=False) as bar:
         reading = bar.add_task("reading traces", total=None)

@@ -284,3 +284,18 @@ def test_a_gopro_video_is_read_from_its_telemetry(tmp_path: Path) -> None:
     assert "read 1 traces" in said
     assert "no map" in said and "no nodes given and none found" in said
     assert not out.exists()
+
+
+def test_keep_never_replaces_a_folder_that_is_not_a_build(
+    trips: list[SimTrace], tmp_path: Path
+) -> None:
+    folder = _upload_folder(trips[:2], tmp_path / "traces")
+    mine = tmp_path / "documents"
+    mine.mkdir()
+    (mine / "thesis.txt").write_text("years of work\n")
+    out = tmp_path / "map.geojson"
+    args = ["map", "build", "--traces", str(folder), "--out", str(out), "--keep", str(mine)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    assert "--keep" in _said(result.output) and "not a map build" in _said(result.output)
+    assert (mine / "thesis.txt").read_text() == "years of work\n"
