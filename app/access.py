@@ -76,6 +76,8 @@ ACCESS: dict[tuple[str, str], Access] = {
     ("GET", "/v1/drives"): Access(DEVICE, 200),
     ("GET", "/v1/drives/{drive_id}"): Access(DEVICE, 200, True),
     ("DELETE", "/v1/drives/{drive_id}"): Access(ADMIN, 204, True),
+    ("DELETE", "/v1/devices/{device_id}/drives"): Access(ADMIN, 200, True),
+    ("GET", "/v1/audit"): Access(ADMIN, 200),
     ("GET", "/v1/drives/{drive_id}/annotation"): Access(DEVICE, 200, True),
     ("GET", "/v1/drives/{drive_id}/annotation/{name}"): Access(DEVICE, 200, True),
     ("GET", "/v1/drives/{drive_id}/labels"): Access(DEVICE, 200, True),

@@ -1,5 +1,5 @@
 """Drive rows and their blobs: lookup scoped to a fleet, annotations and their best labels,
-read models, deletion."""
+read models, list cursors (deletion is app/deletion.py)."""
 
 import base64
 import binascii
@@ -12,13 +12,11 @@ from datetime import datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session, selectinload
 
-from app.db import on_commit
 from app.errors import Problem
 from app.models import (
-    Blob,
+    AuditEntry,
     Drive,
     DriveAnnotation,
-    DriveFile,
     Job,
     JobArtifact,
     MapVersion,
@@ -35,8 +33,6 @@ from app.schemas import (
     TrackSummary,
     UploadRead,
 )
-from app.storage import Storage
-from app.tus import partial_paths
 from ml.data.labels import LabelsRef, RefinedLabelsRef, best_labels, usable_refined
 
 
@@ -234,7 +230,7 @@ def drive_read(drive: Drive) -> DriveRead:
     )
 
 
-def encode_cursor(row: Drive | Job) -> str:
+def encode_cursor(row: Drive | Job | AuditEntry) -> str:
     raw = json.dumps([row.created_at.isoformat(), row.id]).encode()
     return base64.urlsafe_b64encode(raw).decode().rstrip("=")
 
@@ -255,40 +251,3 @@ def decode_cursor(cursor: str) -> tuple[datetime, str]:
             fix="Pass back `next_cursor` from the previous page unchanged, or omit it.",
             field="cursor",
         ) from exc
-
-
-def _blob_still_used(session: Session, sha256: str, drive_id: str) -> bool:
-    other_file = session.scalar(
-        select(DriveFile.id).where(DriveFile.blob_sha256 == sha256, DriveFile.drive_id != drive_id)
-    )
-    other_track = session.scalar(
-        select(Drive.id).where(Drive.track_sha256 == sha256, Drive.id != drive_id)
-    )
-    return other_file is not None or other_track is not None
-
-
-def delete_drive(session: Session, storage: Storage, upload_dir_root: str, drive: Drive) -> None:
-    """Remove the drive's rows, its partial uploads and every blob no other drive references.
-
-    Files go only after the commit, so a failed request never loses stored bytes.
-    """
-    shas = {f.blob_sha256 for f in drive.files}
-    if drive.track_sha256:
-        shas.add(drive.track_sha256)
-    orphans = [s for s in shas if not _blob_still_used(session, s, drive.id)]
-    partials = [p for u in drive.uploads for p in partial_paths(upload_dir_root, u.id)]
-    session.delete(drive)
-    session.flush()
-    blobs = session.scalars(select(Blob).where(Blob.sha256.in_(orphans))).all()
-    keys = [b.storage_key for b in blobs]
-    for blob in blobs:
-        session.delete(blob)
-    session.flush()
-
-    def _remove_files() -> None:
-        for key in keys:
-            storage.delete(key)
-        for path in partials:
-            path.unlink(missing_ok=True)
-
-    on_commit(session, _remove_files)

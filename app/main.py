@@ -23,6 +23,7 @@ from app.jobs import JobQueue, make_celery
 from app.request_guard import ControlCharacterGuard
 from app.routes import (
     areas,
+    audit,
     drives,
     health,
     jobs,
@@ -139,6 +140,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     for module in (health, keys, drives, uploads, jobs, areas, models, localize, navigate, stream):
         app.include_router(module.router)
+    app.include_router(audit.router)
+    app.include_router(drives.devices)
     install_problem_openapi(app, iter_api_routes(app.routes))
     return app
 

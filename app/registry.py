@@ -247,6 +247,7 @@ def model_read(model: ModelVersion, active_map: int | None) -> ModelVersionRead:
         train_job_id=model.train_job_id,
         eval_job_id=model.eval_job_id,
         drive_ids=model.drive_ids,
+        trained_on_deleted_drives=model.trained_on_deleted_drives,
         annotation_versions=model.annotation_versions,
         files=[
             ModelFileRead(

@@ -323,6 +323,10 @@ class MapVersionRead(BaseModel):
     stats: dict[str, Any]
     files: list[str] = Field(description="Documents: fetch each at .../maps/{version}/{name}.")
     drive_ids: list[str]
+    needs_rebuild: bool = Field(
+        description="A drive it was built from has been deleted: build the area's map again."
+    )
+    rebuild_reason: str | None = Field(description="Which drives were deleted.")
     created_at: datetime
     activated_at: datetime | None
 
@@ -439,6 +443,10 @@ class ModelVersionRead(BaseModel):
     train_job_id: str | None
     eval_job_id: str | None
     drive_ids: list[str]
+    trained_on_deleted_drives: list[str] = Field(
+        description="Drives it learned that have since been deleted; its weights still carry "
+        "what it learned from them (retrain without them)."
+    )
     annotation_versions: dict[str, Any] = Field(
         description="Per drive: split, and which labels (sha256, gps or map) it learned."
     )
@@ -535,3 +543,44 @@ class NavigateRead(BaseModel):
     model: ServingModelRead
     map_version: int
     stale: bool = Field(description="Either model learned an older map than the active one.")
+
+
+class DrivesDeleted(BaseModel):
+    """What DELETE /v1/devices/{device_id}/drives removed, and what it marked."""
+
+    device_id: str
+    drive_ids: list[str] = Field(description="The drives deleted.")
+    blobs_deleted: int = Field(description="Uploaded files' blobs no remaining drive shares.")
+    blobs_kept_shared: int = Field(
+        description="Blobs kept: a drive that remains has a file with the same content."
+    )
+    annotations_deleted: int
+    jobs_deleted: int
+    objects_deleted: int = Field(
+        description="Stored objects removed: blobs, frames, crops, labels, reports, plots."
+    )
+    maps_marked: list[str] = Field(description="Map version ids now marked needs_rebuild.")
+    models_marked: list[str] = Field(
+        description="Model version ids now listing these drives in trained_on_deleted_drives."
+    )
+
+
+class AuditEntryRead(BaseModel):
+    """Who did what, to which object, when."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    created_at: datetime
+    actor_key_id: str | None = Field(description="The API key that acted.")
+    actor_key_name: str | None = Field(description="That key's name, when it has one.")
+    actor_role: str
+    action: str = Field(description="e.g. key.create, model.promote, drive.delete.")
+    target_type: str = Field(description="e.g. key, area, map, model, drive, device, fleet.")
+    target_id: str | None
+    detail: dict[str, Any]
+
+
+class AuditPage(BaseModel):
+    items: list[AuditEntryRead]
+    next_cursor: str | None = Field(description="Pass as `cursor` for the next page; null at end.")

@@ -6,6 +6,7 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from sqlalchemy import select
 
 from app import areas
+from app.audit import record
 from app.deps import AdminAuth, DriverAuth, JobsDep, SessionDep, StorageDep
 from app.errors import Problem, problems
 from app.jobkinds import map_build_spec
@@ -75,6 +76,7 @@ def create_area(body: AreaCreate, principal: AdminAuth, session: SessionDep) -> 
     )
     session.add(area)
     session.flush()
+    record(session, principal, "area.create", "area", area.id, {"name": area.name})
     return areas.area_read(session, area)
 
 
@@ -113,7 +115,9 @@ def put_nodes(
     them instead of the proposals. An empty list goes back to building from proposals."""
     area = areas.get_area(session, principal.fleet_id, area_id)
     areas.replace_nodes(session, area, body.nodes)
-    return _nodes(area, NodeStatus.accepted)
+    accepted = _nodes(area, NodeStatus.accepted)
+    record(session, principal, "area.nodes.replace", "area", area.id, {"nodes": len(accepted)})
+    return accepted
 
 
 @router.get("/{area_id}/node-proposals", response_model=list[NodeRead], summary="Proposed nodes")
@@ -132,6 +136,14 @@ def accept_proposals(
 ) -> list[NodeRead]:
     area = areas.get_area(session, principal.fleet_id, area_id)
     areas.accept_proposals(session, area, body.node_ids)
+    record(
+        session,
+        principal,
+        "area.proposals.accept",
+        "area",
+        area.id,
+        {"node_ids": body.node_ids},  # null: all of them
+    )
     return _nodes(area, NodeStatus.accepted)
 
 
@@ -140,6 +152,7 @@ def build_map(area_id: str, principal: AdminAuth, session: SessionDep, jobs: Job
     """Queues `map.build` from every annotated drive in the area (a waiting build is reused)."""
     area = areas.get_area(session, principal.fleet_id, area_id)
     job = jobs.enqueue(session, map_build_spec(principal.fleet_id, area.id))
+    record(session, principal, "map.build", "area", area.id, {"job_id": job.id})
     return JobRead.model_validate(job)
 
 
@@ -171,6 +184,14 @@ def activate_map(
     area = areas.get_area(session, principal.fleet_id, area_id)
     found = areas.get_version(session, area, version)
     areas.activate(session, area, found)
+    record(
+        session,
+        principal,
+        "map.activate",
+        "map",
+        found.id,
+        {"area_id": area.id, "version": version},
+    )
     return MapVersionRead.model_validate(found)
 
 

@@ -1,4 +1,7 @@
-"""/v1/drives: a phone creates a drive, then uploads its files; admins list and delete."""
+"""/v1/drives: a phone creates a drive, then uploads its files; admins list and delete.
+
+/v1/devices/{device_id}/drives: an admin deletes every drive of one phone (its driver) at once.
+"""
 
 from datetime import UTC, datetime
 from typing import Annotated, Literal
@@ -7,11 +10,12 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import selectinload
 
+from app.audit import record
+from app.deletion import delete_drives
 from app.deps import AdminAuth, DeviceAuth, SessionDep, SettingsDep, StorageDep
 from app.drives import (
     annotation_read,
     decode_cursor,
-    delete_drive,
     drive_read,
     encode_cursor,
     get_annotation,
@@ -22,9 +26,10 @@ from app.drives import (
 from app.errors import Problem, problems
 from app.models import Drive, DriveState
 from app.ratelimit import UploadRateLimit
-from app.schemas import DriveAnnotationRead, DriveCreate, DrivePage, DriveRead
+from app.schemas import DriveAnnotationRead, DriveCreate, DrivePage, DriveRead, DrivesDeleted
 
 router = APIRouter(prefix="/v1/drives", tags=["drives"])
+devices = APIRouter(prefix="/v1/devices", tags=["drives"])
 
 
 @router.post(
@@ -197,7 +202,12 @@ def read_labels(
     )
 
 
-@router.delete("/{drive_id}", status_code=204, summary="Delete a drive and its unshared blobs")
+@router.delete(
+    "/{drive_id}",
+    status_code=204,
+    summary="Delete a drive and everything made from it",
+    responses=problems(409),
+)
 def remove_drive(
     drive_id: str,
     principal: AdminAuth,
@@ -205,6 +215,65 @@ def remove_drive(
     storage: StorageDep,
     settings: SettingsDep,
 ) -> Response:
+    """Removes its files' blobs (those no other drive shares), partial uploads, frames,
+    crops, labels, annotation versions, its jobs and their artifacts, and the labels map
+    builds refined from it. Map versions built from it are marked `needs_rebuild`; models
+    trained on it list it in `trained_on_deleted_drives`. 409 while its annotate job runs."""
     drive = get_drive(session, principal.fleet_id, drive_id)
-    delete_drive(session, storage, str(settings.resolved_upload_dir), drive)
+    delete_drives(session, storage, settings, [drive], principal)
     return Response(status_code=204)
+
+
+@devices.delete(
+    "/{device_id}/drives",
+    response_model=DrivesDeleted,
+    summary="Delete every drive of a device (its driver)",
+    responses=problems(409),
+)
+def remove_device_drives(
+    device_id: str,
+    principal: AdminAuth,
+    session: SessionDep,
+    storage: StorageDep,
+    settings: SettingsDep,
+) -> DrivesDeleted:
+    """Like DELETE /v1/drives/{id} for each of the device's drives, in one transaction (all
+    or none), answered at once with what was removed and marked (200). 404 when the fleet has
+    no drive of that device, 409 while one of its annotate jobs runs."""
+    rows = session.scalars(
+        select(Drive)
+        .where(Drive.fleet_id == principal.fleet_id, Drive.device_id == device_id)
+        .order_by(Drive.created_at, Drive.id)
+        .options(selectinload(Drive.files), selectinload(Drive.uploads))
+    ).all()
+    if not rows:
+        raise Problem(
+            404,
+            "device_not_found",
+            f"Your fleet has no drive of device {device_id!r}.",
+            fix="List drives with GET /v1/drives?device_id=... to check the id.",
+            field="device_id",
+        )
+    done = delete_drives(session, storage, settings, rows, principal)
+    counts = {
+        "blobs_deleted": done.blobs_deleted,
+        "blobs_kept_shared": done.blobs_kept_shared,
+        "annotations_deleted": done.annotations_deleted,
+        "jobs_deleted": done.jobs_deleted,
+        "objects_deleted": done.objects_deleted,
+    }
+    record(
+        session,
+        principal,
+        "device.drives.delete",
+        "device",
+        device_id,
+        {"drive_ids": done.drive_ids, **counts},
+    )
+    return DrivesDeleted(
+        device_id=device_id,
+        drive_ids=done.drive_ids,
+        maps_marked=sorted(set(done.maps_marked)),
+        models_marked=sorted(set(done.models_marked)),
+        **counts,
+    )

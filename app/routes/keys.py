@@ -3,6 +3,7 @@
 from fastapi import APIRouter, Response
 from sqlalchemy import select
 
+from app.audit import record
 from app.auth import create_key
 from app.deps import AdminAuth, AnyAuth, SessionDep
 from app.errors import Problem, problems
@@ -26,6 +27,7 @@ def create_api_key(body: KeyCreate, principal: AdminAuth, session: SessionDep) -
     fleet = session.get(Fleet, principal.fleet_id)
     assert fleet is not None
     key, plaintext = create_key(session, fleet, body.role, body.name)
+    record(session, principal, "key.create", "key", key.id, {"role": key.role, "name": key.name})
     return KeyCreated(**KeyRead.model_validate(key).model_dump(), key=plaintext)
 
 
@@ -60,5 +62,7 @@ def revoke_api_key(key_id: str, principal: AdminAuth, session: SessionDep) -> Re
             fix="Revoke it with another admin key.",
             field="key_id",
         )
-    key.revoked_at = key.revoked_at or utcnow()
+    if key.revoked_at is None:  # revoking twice is a no-op, and so not a second entry
+        key.revoked_at = utcnow()
+        record(session, principal, "key.revoke", "key", key.id, {"role": key.role})
     return Response(status_code=204)

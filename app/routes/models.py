@@ -10,6 +10,7 @@ from fastapi import APIRouter, Query, Response
 from sqlalchemy import select
 
 from app import areas, registry
+from app.audit import record
 from app.deps import AdminAuth, DriverAuth, JobsDep, SessionDep, StorageDep
 from app.errors import Problem, problems
 from app.jobkinds import train_spec
@@ -104,6 +105,20 @@ def train(
         models.append(model)
         queued.append(JobRead.model_validate(job))
     session.flush()
+    record(
+        session,
+        principal,
+        "model.train",
+        "area",
+        area.id,
+        {
+            "map_version": version.version,
+            "models": [m.id for m in models],
+            "jobs": [j.id for j in queued],
+            "configs": [c.name for c in body.configs],
+            "drive_ids": drive_ids,
+        },
+    )
     return TrainQueued(models=registry.models_read(session, models), jobs=queued)
 
 
@@ -153,6 +168,14 @@ def promote(
     body = body or PromoteIn()
     model = registry.get_model(session, principal.fleet_id, model_id)
     registry.promote(session, model, principal.key_id, body.force, body.reason)
+    record(
+        session,
+        principal,
+        "model.promote",
+        "model",
+        model.id,
+        {"force": body.force, "reason": body.reason, "previous_id": model.previous_id},
+    )
     return registry.models_read(session, [model])[0]
 
 
@@ -167,6 +190,7 @@ def rollback(model_id: str, principal: AdminAuth, session: SessionDep) -> ModelV
     returns that one."""
     model = registry.get_model(session, principal.fleet_id, model_id)
     previous = registry.rollback(session, model, principal.key_id)
+    record(session, principal, "model.rollback", "model", model.id, {"restored_id": previous.id})
     return registry.models_read(session, [previous])[0]
 
 

@@ -108,6 +108,14 @@ class World:
         drive_id: str = resp.json()["id"]
         return drive_id
 
+    def new_device_drive(self) -> str:
+        """A phone of its own with one drive: the device id."""
+        device_id = f"phone-{uuid.uuid4().hex[:8]}"
+        body = drive_body(device_id=device_id)
+        resp = self.http.post("/v1/drives", json=body, headers=self.own.headers())
+        assert resp.status_code == 201, resp.text
+        return device_id
+
     def new_upload(self, size: int = 20) -> str:
         resp = tus.create(self.http, self.own.headers(), self.new_drive(), "gps", b"x" * size)
         assert resp.status_code == 201, resp.text
@@ -186,6 +194,10 @@ RECIPES: dict[tuple[str, str], Recipe] = {
     ("DELETE", "/v1/drives/{drive_id}"): (
         lambda w: Request("DELETE", f"/v1/drives/{w.new_drive()}")
     ),
+    ("DELETE", "/v1/devices/{device_id}/drives"): lambda w: Request(
+        "DELETE", f"/v1/devices/{w.new_device_drive()}/drives"
+    ),
+    ("GET", "/v1/audit"): _get("/v1/audit", action="key.create"),
     ("GET", "/v1/drives/{drive_id}/annotation"): _get("/v1/drives/{w.drive_id}/annotation"),
     ("GET", "/v1/drives/{drive_id}/annotation/{name}"): _get(
         "/v1/drives/{w.drive_id}/annotation/" + REPORT
