@@ -503,7 +503,8 @@ class LocalizationRead(BaseModel):
     dist_along_m: float | None = Field(description="Distance along that segment.")
     confidence: float = Field(
         description="[0, 1]: how sure the net is of this frame's dot (the mean dot probability "
-        "over the decoded disc); for a PoseNet localizer, which regresses the pose, "
+        "over the decoded disc); smoothed with ours4, the track's (the particles' weight within "
+        "10 m of the position); for a PoseNet localizer, which regresses the pose, "
         "exp(-d / 10 m) with d the regressed position's distance to the nearest mapped road."
     )
     smoothed: bool = Field(description="Smoothed over the session's recent frames.")

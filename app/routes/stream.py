@@ -302,10 +302,13 @@ class _Socket:
             await self.websocket.send_json(message)
 
     async def refuse(self, problem: Problem) -> None:
-        await self.send({"type": "error", "problem": problem.body(PATH)})
-        async with self._lock:
-            # A close reason is at most 123 bytes; the code says it, the message says more.
-            await self.websocket.close(code=POLICY_VIOLATION, reason=problem.code[:100])
+        try:
+            await self.send({"type": "error", "problem": problem.body(PATH)})
+            async with self._lock:
+                # A close reason is at most 123 bytes; the code says it, the message more.
+                await self.websocket.close(code=POLICY_VIOLATION, reason=problem.code[:100])
+        except (WebSocketDisconnect, RuntimeError, OSError):
+            pass  # the phone is already gone: nobody to tell
 
 
 async def _receive_start(websocket: WebSocket) -> StartMessage:

@@ -302,6 +302,7 @@ class _Smoothed:
     heading_rad: float | None
     segment: str | None = None  # known when the smoother runs on the graph (Ours4)
     dist_along_m: float | None = None
+    confidence: float | None = None  # Ours4: the particles' weight near the estimate
 
 
 def _ours4(
@@ -331,7 +332,9 @@ def _ours4(
         return None, kept
     out = step.output
     return (
-        _Smoothed(out.x_m, out.y_m, out.heading_rad, str(out.segment), float(out.s_m)),
+        _Smoothed(
+            out.x_m, out.y_m, out.heading_rad, str(out.segment), float(out.s_m), out.confidence
+        ),
         kept,
     )
 
@@ -379,8 +382,13 @@ def localize(
             new_state["ours4"] = ours4_entry
         runtime.sessions.put(session_key, new_state)
     active = serving_.active
+    # With Ours4 the position is the track's, so is the confidence: a frame without a dot of
+    # its own may still be placed by the frames before it.
+    track_confidence = smoothed.confidence if smoothed is not None else None
     common = {
-        "confidence": round(raw.confidence, 4),
+        "confidence": round(
+            track_confidence if track_confidence is not None else raw.confidence, 4
+        ),
         "smoothed": session_key is not None and len(history) > 1,
         "smoothing": method if session_key else "none",
         "session": session_id,
