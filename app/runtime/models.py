@@ -37,8 +37,16 @@ class ModelRef:
 class ModelCache:
     """model id -> LoadedLocalizer | LoadedNavigator; least recently used evicted."""
 
-    def __init__(self, storage: Storage, root: Path, backend: str = "torch", size: int = 4) -> None:
+    def __init__(
+        self,
+        storage: Storage,
+        root: Path,
+        backend: str = "torch",
+        size: int = 4,
+        device: str = "cpu",
+    ) -> None:
         self.storage, self.root, self.backend, self.size = storage, root, backend, size
+        self.device = device  # torch's device (bench/serve.py --device cuda); onnx: the CPU
         self._models: collections.OrderedDict[str, Any] = collections.OrderedDict()
         self._lock = threading.Lock()
         self._loading = threading.Lock()  # one load at a time: a model is ~MBs and seconds
@@ -72,7 +80,9 @@ class ModelCache:
 
         run_dir = self.root / ref.id
         run_dir.mkdir(parents=True, exist_ok=True)
-        wanted = [*RUN_FILES, *([ONNX_FILE] if self.backend == "onnx" else [])]
+        # A model without an ONNX export (none could be made) still serves, with torch.
+        onnx = self.backend == "onnx" and ONNX_FILE in ref.files
+        wanted = [*RUN_FILES, *([ONNX_FILE] if onnx else [])]
         for name in wanted:
             dest = run_dir / name
             if not dest.exists():
@@ -82,10 +92,10 @@ class ModelCache:
                 tmp.replace(dest)
         spec = infer.read_serving_spec(run_dir)
         forward: infer.Forward
-        if self.backend == "onnx":
+        if onnx:
             forward = infer.OnnxForward(run_dir / ONNX_FILE)
         else:
-            forward = infer.TorchForward(infer.load_module(run_dir))
+            forward = infer.TorchForward(infer.load_module(run_dir), self.device)
         if ref.kind == "localizer":
             return infer.LoadedLocalizer.build(
                 forward, infer.localizer_spec(spec), model_map.road_map
