@@ -95,8 +95,11 @@ class Settings(BaseSettings):
         description="Redis URL for driver sessions (/v1/localize smoothing, /v1/navigate "
         "history), shared by every API worker; empty: in-process (one worker).",
     )
+    # onnxruntime by default: on the served nets its forward pass took several times less CPU
+    # and wall time than torch's on the same inputs, the same within 1e-4 (bench/serve.py;
+    # bench/results/serve.json, "backends"); tests/app/test_inference_backends.py holds both.
     inference_backend: str = Field(
-        "torch", description="How the API runs models: torch, or onnx (onnxruntime)."
+        "onnx", description="How the API runs models: onnx (onnxruntime), or torch."
     )
     # Per-key rate limits (app/ratelimit.py), in Redis when cache_url is set. Generous: a phone
     # streaming 10 frames/s, or uploading 256 KiB chunks at 100 Mbit/s, is never refused.
