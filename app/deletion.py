@@ -9,7 +9,9 @@ the drive need a rebuild, and models trained on it say they learned deleted data
 
 Rows go in the request's transaction; stored bytes go only after it commits (app.db.on_commit),
 so a failed request never loses bytes whose rows remain. An annotate job still running refuses
-the deletion (409): it would write the drive's frames again after they were removed.
+the deletion (409): it would write the drive's frames again after they were removed; so does a
+running map build of an area the drive's track touches: it read the drive at its start and
+would record a version built from it, with its refined labels.
 """
 
 from collections.abc import Sequence
@@ -19,12 +21,15 @@ from pathlib import Path
 from sqlalchemy import delete, or_, select
 from sqlalchemy.orm import Session
 
+from app.areas import overlaps
 from app.audit import record
 from app.auth import Principal
 from app.config import Settings
 from app.db import on_commit
 from app.errors import Problem
+from app.jobkinds import MAP_BUILD
 from app.models import (
+    Area,
     Blob,
     Drive,
     DriveAnnotation,
@@ -90,6 +95,32 @@ def _drive_jobs(session: Session, drive: Drive) -> list[Job]:
             field="drive_id",
         )
     return jobs
+
+
+def _no_map_build_reading(session: Session, drive: Drive) -> None:
+    """409 while a map build that may have read the drive runs (module docstring)."""
+    bounds = (drive.annotation or {}).get("bounds")
+    if not bounds:
+        return  # never annotated: no build reads it
+    builds = session.scalars(
+        select(Job).where(
+            Job.fleet_id == drive.fleet_id,
+            Job.kind == MAP_BUILD,
+            Job.status == JobStatus.running.value,
+        )
+    )
+    for job in builds:
+        area = session.get(Area, str(job.payload.get("area_id", "")))
+        if area is not None and overlaps(area, bounds):
+            raise Problem(
+                409,
+                "map_build_running",
+                f"Map build {job.id} of area {area.id!r} is running and may have read drive "
+                f"{drive.id!r}; it would record a map version built from it.",
+                fix=f"Wait until job {job.id} ends (GET /v1/jobs/{job.id}) or cancel it, then "
+                "delete again; the map versions it made are then marked for a rebuild.",
+                field="drive_id",
+            )
 
 
 def _job_artifacts(session: Session, drive: Drive, jobs: Sequence[Job], out: Deleted) -> None:
@@ -171,6 +202,7 @@ def _delete_one(
 ) -> None:
     before = (len(out.keys), out.annotations_deleted, out.jobs_deleted)
     jobs = _drive_jobs(session, drive)
+    _no_map_build_reading(session, drive)
     _job_artifacts(session, drive, jobs, out)
     _maps(session, drive, out)
     _models(session, drive, out)

@@ -316,6 +316,43 @@ def test_a_running_annotate_job_refuses_the_deletion_and_nothing_changes(
     assert [e for e in audit if e["action"].endswith("delete")] == []
 
 
+def test_a_running_map_build_over_the_drive_refuses_its_deletion(
+    http: httpx.Client, settings: Settings, fleet: FleetKeys
+) -> None:
+    """It read the drive at its start; the version it records would be built from it."""
+    area = http.post(
+        "/v1/areas", json={"name": "block", "bounds": BOUNDS}, headers=fleet.headers("admin")
+    ).json()
+    inside = {"min_lat": 60.169, "min_lon": 24.939, "max_lat": 60.171, "max_lon": 24.941}
+    outside = {"min_lat": 10.0, "min_lon": 10.0, "max_lat": 10.1, "max_lon": 10.1}
+    drives = {}
+    with session_scope(_factory(settings)) as session:
+        for name, bounds in (("inside", inside), ("outside", outside)):
+            drive_id = _new_drive(http, fleet, f"phone-{name}", 0)
+            drive = session.get_one(Drive, drive_id)
+            drive.state, drive.annotation = "annotated", {"job_id": "j", "bounds": bounds}
+            drives[name] = drive_id
+        build = Job(
+            kind="map.build",
+            fleet_id=fleet.id,
+            payload={"area_id": area["id"]},
+            status=JobStatus.running.value,
+        )
+        session.add(build)
+        session.flush()
+        build_id = build.id
+    refused = http.delete(f"/v1/drives/{drives['inside']}", headers=fleet.headers("admin"))
+    assert refused.status_code == 409, refused.text
+    assert refused.json()["code"] == "map_build_running" and build_id in refused.json()["fix"]
+    # A drive the area's build never reads goes at once.
+    done = http.delete(f"/v1/drives/{drives['outside']}", headers=fleet.headers("admin"))
+    assert done.status_code == 204, done.text
+    with session_scope(_factory(settings)) as session:
+        session.get_one(Job, build_id).status = JobStatus.succeeded.value
+    done = http.delete(f"/v1/drives/{drives['inside']}", headers=fleet.headers("admin"))
+    assert done.status_code == 204, done.text
+
+
 def test_deleting_an_annotated_video_drive_removes_its_frames(
     stack: Stack, shared_data: Path, record_property: Record
 ) -> None:
