@@ -8,6 +8,8 @@ import hashlib
 from pathlib import Path
 
 from sqlalchemy import select
+from sqlalchemy.dialects.postgresql import insert as postgresql_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from app.config import Settings
@@ -128,9 +130,16 @@ def _store_blob(
     else:
         storage.put_file(key, src)
     if blob is None:
-        blob = Blob(sha256=sha256, size_bytes=size, media_type=media_type, storage_key=key)
-        session.add(blob)
-        session.flush()
+        # Two uploads of the same bytes finishing at once both found no row: a plain INSERT
+        # made the second a 500 (UNIQUE blobs.sha256, bench/load.py). The loser's insert is a
+        # no-op instead, and both use the one row.
+        row = {"sha256": sha256, "size_bytes": size, "media_type": media_type, "storage_key": key}
+        if session.get_bind().dialect.name == "postgresql":
+            session.execute(postgresql_insert(Blob).values(**row).on_conflict_do_nothing())
+        else:
+            session.execute(sqlite_insert(Blob).values(**row).on_conflict_do_nothing())
+        blob = session.get(Blob, sha256)
+        assert blob is not None  # ours, or the one that won the race (committed before ours)
     return blob
 
 
