@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -268,9 +269,17 @@ def read_head(path: Path) -> bytes:
         return handle.read(_HEAD_BYTES)
 
 
+# The probe runs below the CPU priority of the server that spawns it: on a busy machine the
+# server's requests get the CPU first, and a probe (~0.3 CPU-s of Python and FFmpeg start-up)
+# takes what is left. Under 20 uploading phones, GETs waited seconds behind probes otherwise
+# (bench/load.py).
+CHILD_NICE = ["nice", "-n", "10"] if shutil.which("nice") else []
+
+
 def _child_command(path: Path, limits: VideoLimits) -> list[str]:
     limits_json = json.dumps(asdict(limits))
-    return [sys.executable, "-m", "ml.video_probe", "--limits", limits_json, "--", str(path)]
+    probe = [sys.executable, "-m", "ml.video_probe", "--limits", limits_json, "--", str(path)]
+    return [*CHILD_NICE, *probe]
 
 
 def _child_env() -> dict[str, str]:

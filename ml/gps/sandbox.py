@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -27,6 +28,8 @@ from ml.gps.base import GpsError
 from ml.track import Track, TrackCsvError, read_track_csv, write_track_csv
 
 _STDERR_TAIL_CHARS = 400
+# Below the server's CPU priority, like ml.video's probe: its requests get the CPU first.
+CHILD_NICE = ["nice", "-n", "10"] if shutil.which("nice") else []
 GPMF = "gpmf"  # the source_format of a GoPro video's own GPS
 _FIX_TOO_COMPLEX = (
     "Upload one drive per file: the phone's own GPX, NMEA or CSV log of that drive, not a "
@@ -65,6 +68,7 @@ def _run_child(path: str | os.PathLike[str], fmt: str, limits: ParseLimits) -> T
     with tempfile.TemporaryDirectory(prefix="gps-parse-") as tmp:
         out = Path(tmp) / "track.csv"
         command = [
+            *CHILD_NICE,
             sys.executable,
             "-m",
             "ml.gps.sandbox",
