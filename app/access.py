@@ -69,6 +69,8 @@ class Caller(enum.StrEnum):
 ACCESS: dict[tuple[str, str], Access] = {
     ("GET", "/v1/health"): Access(PUBLIC, 200),
     ("GET", "/v1/me"): Access(ANY_ROLE, 200),
+    ("GET", "/v1/fleet/settings"): Access(ADMIN, 200),
+    ("PATCH", "/v1/fleet/settings"): Access(ADMIN, 200),
     ("POST", "/v1/keys"): Access(ADMIN, 201),
     ("GET", "/v1/keys"): Access(ADMIN, 200),
     ("DELETE", "/v1/keys/{key_id}"): Access(ADMIN, 204, True),

@@ -25,6 +25,7 @@ from app.routes import (
     areas,
     audit,
     drives,
+    fleet,
     health,
     jobs,
     keys,
@@ -140,6 +141,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     for module in (health, keys, drives, uploads, jobs, areas, models, localize, navigate, stream):
         app.include_router(module.router)
+    app.include_router(fleet.router)
     app.include_router(audit.router)
     app.include_router(drives.devices)
     install_problem_openapi(app, iter_api_routes(app.routes))

@@ -585,3 +585,25 @@ class AuditEntryRead(BaseModel):
 class AuditPage(BaseModel):
     items: list[AuditEntryRead]
     next_cursor: str | None = Field(description="Pass as `cursor` for the next page; null at end.")
+
+
+class FleetSettingsRead(BaseModel):
+    """A fleet's settings."""
+
+    fleet_id: str
+    fleet_name: str
+    blur_frames: bool = Field(
+        description="Faces and number plates are blurred before a frame is kept for training."
+    )
+
+
+class FleetSettingsUpdate(BaseModel):
+    """The settings to change; those left out keep their value."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    blur_frames: bool | None = Field(
+        None,
+        description="false keeps frames as shot (an audited admin action); it applies to "
+        "drives annotated from then on.",
+    )

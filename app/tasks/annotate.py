@@ -1,5 +1,6 @@
 """`annotate.drive`: labels, training frames, report and plot of one uploaded drive (issue 5)."""
 
+import dataclasses
 import json
 import math
 import posixpath
@@ -16,12 +17,13 @@ from app.db import session_scope
 from app.drives import latest_annotation
 from app.jobkinds import ANNOTATE_DRIVE, map_build_spec
 from app.jobs import JobCancelled, JobContext, JobFailed, JobLeaseLost, job_handler
-from app.models import Area, Blob, Drive, DriveAnnotation, DriveState, FileKind
+from app.models import Area, Blob, Drive, DriveAnnotation, DriveState, FileKind, Fleet
 from app.storage import sha256_file
 from app.tasks.common import materialize
 from ml.data.frames import META
 from ml.drive_annotation import FRAMES, LABELS, REPORT, DriveAnnotationConfig, annotate_drive
 from ml.frames import FramesError
+from ml.privacy import PrivacyConfig
 from ml.track import Track, read_track_csv
 
 
@@ -32,6 +34,7 @@ class _DriveInputs:
     track_source: str
     start_s: float
     hfov_deg: float
+    blur_frames: bool  # the fleet's privacy setting when the job started (issue 19.6)
 
 
 def _hfov_deg(camera: dict[str, Any]) -> float:
@@ -53,12 +56,15 @@ def _start_annotation(ctx: JobContext, drive_id: str) -> _DriveInputs:
         video_blob = session.get(Blob, video.blob_sha256)
         assert video_blob is not None
         drive.state = DriveState.annotating.value
+        fleet = session.get(Fleet, drive.fleet_id)
         return _DriveInputs(
             video_key=video_blob.storage_key,
             track_key=track_blob.storage_key,
             track_source=drive.track_source or "csv",
             start_s=drive.started_at.timestamp(),
             hfov_deg=_hfov_deg(drive.camera),
+            # Blurring unless the fleet turned it off: a missing row is no opt-out.
+            blur_frames=fleet is None or fleet.blur_frames,
         )
 
 
@@ -128,7 +134,25 @@ def _track_bounds(track: Track) -> dict[str, float]:
     }
 
 
-def _summary(report: dict[str, Any], artifacts: list[str], track: Track) -> dict[str, Any]:
+def annotation_config(hfov_deg: float, blur_frames: bool) -> DriveAnnotationConfig:
+    """The annotation's config for a camera and the fleet's privacy setting."""
+    config = DriveAnnotationConfig().with_camera(hfov_deg)
+    privacy = PrivacyConfig() if blur_frames else None
+    return dataclasses.replace(config, frames=dataclasses.replace(config.frames, privacy=privacy))
+
+
+def _privacy_summary(frames_dir: Path) -> dict[str, Any]:
+    """How many faces and plates were blurred in the drive's frames (from their meta.json)."""
+    privacy = json.loads((frames_dir / META).read_text()).get("privacy")
+    if privacy is None:
+        return {"blurred": False}
+    keys = ("faces", "plates", "frames_with_boxes", "frames_searched", "detect_ms_per_frame")
+    return {"blurred": True, **{k: privacy[k] for k in keys}}
+
+
+def _summary(
+    report: dict[str, Any], artifacts: list[str], track: Track, privacy: dict[str, Any]
+) -> dict[str, Any]:
     sync = report["sync"]
     return {
         "bounds": _track_bounds(track),
@@ -140,6 +164,7 @@ def _summary(report: dict[str, Any], artifacts: list[str], track: Track) -> dict
         "frames_labelled": report["n_frames_state_valid"],
         "frames_future_valid": report["n_frames_future_valid"],
         "dropped_fixes": report["dropped"],
+        "privacy": privacy,
         "artifacts": artifacts,
     }
 
@@ -161,13 +186,14 @@ def annotate_drive_job(ctx: JobContext) -> dict[str, Any]:
             work = Path(tmp)
             video = materialize(ctx, inputs.video_key, work / "video")
             track = read_track_csv(ctx.storage.get_bytes(inputs.track_key), inputs.track_source)
-            config = DriveAnnotationConfig().with_camera(inputs.hfov_deg)
+            config = annotation_config(inputs.hfov_deg, inputs.blur_frames)
             out = annotate_drive(config, video, track, inputs.start_s, work / "out", progress)
             ctx.progress(0.9, "storing artifacts")
             names = [p.relative_to(out).as_posix() for p in sorted(out.rglob("*")) if p.is_file()]
             keys = {name: ctx.write_artifact_file(name, out / name) for name in names}
             report = json.loads((out / REPORT).read_text())
             stored = StoredAnnotation(keys, sha256_file(out / LABELS), report)
+            privacy = _privacy_summary(out / FRAMES)
     except (JobCancelled, JobLeaseLost):
         raise
     except FramesError as exc:
@@ -176,7 +202,7 @@ def annotate_drive_job(ctx: JobContext) -> dict[str, Any]:
     except Exception as exc:
         _finish_annotation(ctx, drive_id, {"error": f"{type(exc).__name__}: {exc}"})
         raise
-    summary = _summary(report, names, track)
+    summary = _summary(report, names, track, privacy)
     _finish_annotation(ctx, drive_id, summary, stored)
     _chain_map_builds(ctx, summary["bounds"])
     return {k: v for k, v in summary.items() if k != "artifacts"}

@@ -185,6 +185,11 @@ def _get(url: str, **params: str) -> Recipe:
 RECIPES: dict[tuple[str, str], Recipe] = {
     ("GET", "/v1/health"): _get("/v1/health"),
     ("GET", "/v1/me"): _get("/v1/me"),
+    ("GET", "/v1/fleet/settings"): _get("/v1/fleet/settings"),
+    # The value it has already (the default): the world's later annotations stay blurred.
+    ("PATCH", "/v1/fleet/settings"): lambda w: Request(
+        "PATCH", "/v1/fleet/settings", json={"blur_frames": True}
+    ),
     ("POST", "/v1/keys"): lambda w: Request("POST", "/v1/keys", json={"role": "driver"}),
     ("GET", "/v1/keys"): _get("/v1/keys"),
     ("DELETE", "/v1/keys/{key_id}"): lambda w: Request("DELETE", f"/v1/keys/{w.new_key()}"),

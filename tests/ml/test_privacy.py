@@ -59,7 +59,7 @@ def _detail(image: npt.NDArray[np.uint8], box: tuple[int, int, int, int]) -> flo
     return float(cv2.Laplacian(gray.astype(np.float64), cv2.CV_64F).var())
 
 
-def _obscured(
+def obscured(
     after: npt.NDArray[np.uint8], before: npt.NDArray[np.uint8], box: tuple[int, int, int, int]
 ) -> bool:
     """The box's pixel variance dropped and 90 % of its fine detail is gone."""
@@ -72,7 +72,7 @@ def test_the_face_in_a_real_photo_is_found_and_blurred() -> None:
     faces = [b for b in boxes if b.kind == "face"]
     assert max(_iou(b, HOPPER_FACE) for b in faces) >= 0.5, faces
     # The face's detail is gone...
-    assert _obscured(blurred, image, HOPPER_FACE)
+    assert obscured(blurred, image, HOPPER_FACE)
     # ...and away from every grown box the photo is untouched.
     assert np.array_equal(blurred[:, :60], image[:, :60])
     assert not np.array_equal(blurred, image)
@@ -102,7 +102,7 @@ def test_boxes_scale_to_a_smaller_copy_of_the_frame() -> None:
     small = np.asarray(cv2.resize(image, (256, 300), interpolation=cv2.INTER_AREA), np.uint8)
     out = blur_boxes(small, [box], PrivacyConfig(), (0.5, 0.5))
     half = (80, 75, 180, 165)
-    assert _obscured(out, small, half)
+    assert obscured(out, small, half)
     assert np.array_equal(out[:, :60], small[:, :60])
 
 
@@ -148,12 +148,12 @@ def test_stored_frames_are_blurred_when_privacy_is_on(tmp_path: Path) -> None:
     assert len(raw) == len(blurred) >= 2
     for i in range(len(raw)):
         before, after = raw[i][0], blurred[i][0]
-        assert _obscured(after, before, STORED_FACE)
+        assert obscured(after, before, STORED_FACE)
         assert np.array_equal(after[:, :150], before[:, :150])  # the sidewalk is untouched
     # The motion branch's grayscale past frames (160x90) are blurred too.
     assert len(blurred.gray_t_s) >= 1
     for j in range(len(blurred.gray_t_s)):
-        assert _obscured(blurred.gray(j), raw.gray(j), GRAY_FACE)
+        assert obscured(blurred.gray(j), raw.gray(j), GRAY_FACE)
     privacy = json.loads((blurred_dir / "meta.json").read_text())["privacy"]
     assert privacy["frames_searched"] == len(blurred)
     assert privacy["faces"] >= len(blurred)
