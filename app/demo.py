@@ -114,6 +114,9 @@ def run_demo(data_dir: Path, console: Console) -> None:
         Progress(console=console) as progress,
     ):
         console.print(f"server on {base_url} (SQLite + local blobs) and one job worker")
+        # The drive world shows nobody: the admin turns face and plate blurring off (an
+        # audited action), which would otherwise cost ~0.15 s of CPU per stored frame.
+        api(base_url, keys[Role.admin], "PATCH", "/v1/fleet/settings", json={"blur_frames": False})
         area = api(base_url, keys[Role.admin], "POST", "/v1/areas", json=_area_body(drives))
         nodes = _town_nodes(work / "truth" / "town" / "nodes.geojson")
         api(base_url, keys[Role.admin], "PUT", f"/v1/areas/{area['id']}/nodes", json=nodes)
