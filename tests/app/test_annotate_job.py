@@ -44,7 +44,9 @@ def _wait_annotated(http: httpx.Client, keys: FleetKeys, drive_id: str) -> dict[
         drive: dict[str, object] = http.get(f"/v1/drives/{drive_id}", headers=keys.headers()).json()
         return drive if drive["state"] in ("annotated", "failed") else None
 
-    return wait_for(done, 180, 0.5, "the drive to be annotated")
+    # 600 s: the fleet blurs faces and plates by default, ~0.5-1 s of CPU per sampled frame
+    # (issue 19.6), on a 2-core machine shared with other tests.
+    return wait_for(done, 600, 0.5, "the drive to be annotated")
 
 
 def test_gopro_drive_is_annotated_by_a_worker(
