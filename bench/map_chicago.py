@@ -16,6 +16,11 @@ Nodes (``--nodes``): ``truth`` = junctions (degree >= 3) of the ground truth cut
 roads, the "centre and radius" an admin would give (paper § Analytical Map Representation),
 each a ``--radius-m`` disc; ``proposed`` = ml.roadmap.proposals.propose_nodes on the tracks.
 
+Rare roads (issue 18): the build keeps roads driven once or twice when ml.roadmap.evidence
+finds them consistent (off the confirmed roads for ``--off-share`` of their length, or the
+other direction of one), not by a traversal count; ``--min-traversals 3 --off-share -1`` is
+the pre-issue-18 map. ``--branch`` adds nodes where rare roads leave confirmed ones.
+
 Published figures: Ahmed et al. (GeoInformatica 2015) score the benchmark's algorithms on
 Chicago with their own path-based / graph-sampling distances; no table of those figures ships
 in shared/data or tools/mapeval, so none is printed (and those metrics are not mapeval's).
@@ -24,11 +29,14 @@ in shared/data or tools/mapeval, so none is printed (and those metrics are not m
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import pickle
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -42,6 +50,7 @@ from ml.clean import CleanConfig
 from ml.geo import LocalFrame
 from ml.roadmap.align import build_map, join_stats
 from ml.roadmap.chicago import CHICAGO_CRS, extract_trips, read_trips, write_truth_csv
+from ml.roadmap.evidence import BranchConfig, EvidenceConfig, drop_strays
 from ml.roadmap.export import centreline_geojson
 from ml.roadmap.fit import MapBuildConfig, drop_rare
 from ml.roadmap.graph import Intersection, NodeIndex
@@ -105,6 +114,21 @@ def dense_tracks_m(
     return out
 
 
+def cached(folder: Path | None, name: str, make: Callable[[], Any]) -> Any:
+    """make(), pickled under folder/name and read from there next time (no folder: make()).
+    The proposals take minutes on the shared 2 cores; the build and its judging, measured
+    here, do not reuse anything."""
+    if folder is None:
+        return make()
+    path = folder / name
+    if path.is_file():
+        return pickle.loads(path.read_bytes())
+    value = make()
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(pickle.dumps(value))
+    return value
+
+
 # --------------------------------------------------------------------------- nodes
 
 
@@ -163,6 +187,12 @@ def frequent_roads(road_map: RoadMap, min_traversals: int) -> RoadMap:
     return RoadMap(road_map.nodes, kept, road_map.sample_step_m)
 
 
+def consistent_roads(road_map: RoadMap, evidence: EvidenceConfig) -> RoadMap:
+    """The map without the rare roads ml.roadmap.evidence calls stray traces (the build does
+    the same before its refit; filtering one unfiltered build scores several settings)."""
+    return RoadMap(road_map.nodes, drop_strays(road_map.segments, evidence), road_map.sample_step_m)
+
+
 # --------------------------------------------------------------------------- scoring
 
 
@@ -201,9 +231,27 @@ def main() -> int:
     ap.add_argument("--step-m", type=float, default=1.0, help="densified track spacing")
     ap.add_argument("--trips", type=int, default=0, help="use only the first N trips (0: all)")
     ap.add_argument(
-        "--min-traversals", type=int, nargs="+", default=[3], help="drop rarer segments"
+        "--min-traversals", type=int, nargs="+", default=[1], help="drop rarer segments"
+    )
+    # Issue 18: roads driven once or twice are judged by ml.roadmap.evidence; -1: no judging
+    # (every segment driven >= --min-traversals times is kept, as before issue 18).
+    ap.add_argument(
+        "--off-share",
+        type=float,
+        nargs="+",
+        default=[EvidenceConfig().min_off_share],
+        help="keep a rare road with at least this share off other roads (-1: keep all)",
+    )
+    ap.add_argument(
+        "--branch", action="store_true", help="nodes where rare roads leave confirmed ones"
+    )
+    ap.add_argument(
+        "--keep-full", action="store_true", help="pickle the unjudged map for map_evidence.py"
     )
     ap.add_argument("--out", type=Path, default=None, help="keep maps and scores here")
+    ap.add_argument(
+        "--cache", type=Path, default=None, help="reuse densified tracks and proposed nodes"
+    )
     a = ap.parse_args()
     a.out = out = a.out or Path(tempfile.mkdtemp(prefix="map_chicago_"))
     out.mkdir(parents=True, exist_ok=True)
@@ -221,7 +269,8 @@ def main() -> int:
     print("published figures (Ahmed et al. 2015): not available offline; ours only")
     for smooth in a.smooth:
         t0 = time.time()
-        tracks = dense_tracks_m(trips, frame, smooth, a.step_m)
+        tracks = cached(a.cache, f"tracks_{smooth}_{a.step_m:g}m_{len(trips)}.pkl",
+                        lambda s=smooth: dense_tracks_m(trips, frame, s, a.step_m))  # fmt: skip
         km = sum(float(np.sum(np.hypot(*np.diff(p, axis=0).T))) for p in tracks) / 1000
         took_s = time.time() - t0
         print(f"[{smooth}] {len(tracks)} pieces, {km:.0f} km at {a.step_m} m ({took_s:.0f} s)")
@@ -244,12 +293,18 @@ def run(
     raw = (
         truth_nodes(frame, gt, trips_dir, args.radius_m)
         if kind == "truth"
-        else proposed_nodes(tracks)
-    )
+        else cached(args.cache, f"nodes_{smooth}_{args.step_m:g}m_{len(tracks)}.pkl",
+                    lambda: proposed_nodes(tracks))
+    )  # fmt: skip
     nodes = NodeIndex.build(raw)
     t_nodes = time.time() - t0
     try:
-        full = build_map(tracks, nodes, MapBuildConfig())
+        # One build without judging; each --off-share judges it afterwards.
+        unjudged = MapBuildConfig(
+            evidence=EvidenceConfig(min_off_share=0.0),
+            branch=BranchConfig() if args.branch else None,
+        )
+        full = build_map(tracks, nodes, unjudged)
     except ValueError as exc:  # a fit the build cannot make: report it, run the rest
         print(f"{kind}/{smooth}: build_map FAILED with {len(nodes.nodes)} nodes: {exc}")
         return
@@ -258,12 +313,16 @@ def run(
     print(
         f"{kind}/{smooth}: {len(raw)} nodes -> {len(nodes.nodes)} merged (radius median "
         f"{np.median(radii):.0f} m, max {radii.max():.0f} m); nodes {t_nodes:.0f} s, "
-        f"build {t_build:.0f} s"
+        f"build {t_build:.0f} s; {len(full.nodes.nodes) - len(nodes.nodes)} branch nodes"
     )
-    for k in args.min_traversals:
+    if args.keep_full:
+        (args.out / f"full_{kind}_{smooth}.pkl").write_bytes(pickle.dumps((full, tracks)))
+    for k, share in itertools.product(args.min_traversals, args.off_share):
         road_map = frequent_roads(full, k)
-        label = f"{kind}/{smooth}/>={k}"
-        name = f"{kind}_{smooth}_min{k}"
+        if share >= 0:
+            road_map = consistent_roads(road_map, EvidenceConfig(min_off_share=share))
+        label = f"{kind}/{smooth}/>={k}/off{share:g}"
+        name = f"{kind}_{smooth}_min{k}" + (f"_off{share:g}" if share >= 0 else "")
         cand = args.out / f"map_{name}.geojson"
         # The unmerged discs: lines end at each junction's centre, not a merged disc's middle.
         cand.write_text(json.dumps(centreline_geojson(road_map, frame, junctions=raw)))

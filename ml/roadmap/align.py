@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ml.poly import Poly
+from ml.roadmap.evidence import branch_points, drop_strays
 from ml.roadmap.fit import (
     Buckets,
     MapBuildConfig,
@@ -38,7 +39,7 @@ from ml.roadmap.fit import (
     neighbour_data,
     refit_with_neighbours,
 )
-from ml.roadmap.graph import NodeIndex, RoadId, SegmentId, TurnId
+from ml.roadmap.graph import Intersection, NodeIndex, RoadId, SegmentId, TurnId
 from ml.roadmap.map import RoadMap, Segment, successors
 
 FloatArray = npt.NDArray[np.float64]
@@ -379,18 +380,50 @@ def build_map_aligned(
     tracks_xy_m: Sequence[FloatArray], nodes: NodeIndex, config: MapBuildConfig
 ) -> tuple[RoadMap, list[FloatArray]]:
     """build_map, and the tracks with their estimated slow GPS error taken off (the input
-    tracks when config.align_iterations is 0): ml.roadmap.refine corrects labels with them."""
-    buckets = bucket_tracks(tracks_xy_m, nodes, config)
-    aligned = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in tracks_xy_m]
-    if config.align_iterations:
-        aligned, buckets = align_passes(tracks_xy_m, nodes, config, buckets)
-    initial = drop_duplicates(
-        drop_rare(fit_initial(buckets, config), config.min_traversals), config
+    tracks when config.align_iterations is 0): ml.roadmap.refine corrects labels with them.
+
+    With config.branch, nodes are added where rare roads leave or rejoin confirmed ones
+    (ml.roadmap.evidence.branch_points) and the tracks are bucketed and aligned again: the
+    returned map's nodes are then the given ones plus those.
+    """
+    buckets, aligned = _aligned_buckets(tracks_xy_m, nodes, config)
+    fits = fit_initial(buckets, config)
+    if config.branch is not None:
+        points = branch_points(fits, nodes.centres_m, nodes.radii_m, config.evidence, config.branch)
+        if points.shape[0]:
+            nodes = with_branch_nodes(nodes, points, config.branch.radius_m)
+            buckets, aligned = _aligned_buckets(tracks_xy_m, nodes, config)
+            fits = fit_initial(buckets, config)
+    initial = drop_strays(
+        drop_duplicates(drop_rare(fits, config.min_traversals), config), config.evidence
     )
     segments = refit_with_neighbours(initial, config)
     if config.pin_joins:
         segments = pin_joins(segments, config)
     return RoadMap(nodes, segments, config.sample_step_m), aligned
+
+
+def _aligned_buckets(
+    tracks_xy_m: Sequence[FloatArray], nodes: NodeIndex, config: MapBuildConfig
+) -> tuple[Buckets, list[FloatArray]]:
+    buckets = bucket_tracks(tracks_xy_m, nodes, config)
+    aligned = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in tracks_xy_m]
+    if config.align_iterations:
+        aligned, buckets = align_passes(tracks_xy_m, nodes, config, buckets)
+    return buckets, aligned
+
+
+def with_branch_nodes(nodes: NodeIndex, points_m: FloatArray, radius_m: float) -> NodeIndex:
+    """The nodes plus a radius_m disc at each point, named branch<k> (k past any such id)."""
+    taken = set(nodes.ids())
+    extra: list[Intersection] = []
+    k = 0
+    for x, y in points_m:
+        while f"branch{k}" in taken:
+            k += 1
+        taken.add(f"branch{k}")
+        extra.append(Intersection(f"branch{k}", float(x), float(y), radius_m))
+    return NodeIndex.build([*nodes.nodes, *extra])
 
 
 @dataclass(frozen=True)

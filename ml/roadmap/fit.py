@@ -22,12 +22,13 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
 
 from ml.poly import Poly, fit_poly
+from ml.roadmap.evidence import BranchConfig, EvidenceConfig
 from ml.roadmap.graph import NodeIndex, RoadId, SegmentId, TurnId
 from ml.roadmap.map import Segment, predecessors, successors
 
@@ -79,6 +80,12 @@ class MapBuildConfig:
     # and a 1131 m one past a node, seed 2026); 0.6 is between the two groups.
     duplicate_m: float = 8.0
     duplicate_share: float = 0.6
+    # Roads driven once or twice: kept when their evidence is consistent, dropped as stray
+    # traces otherwise (ml.roadmap.evidence, issue 18; thresholds from bench/map_evidence.py).
+    evidence: EvidenceConfig = field(default_factory=EvidenceConfig)
+    # Nodes where a rare road leaves a confirmed one, and a second bucketing (align.py);
+    # None: the given nodes only.
+    branch: BranchConfig | None = None
 
     def __post_init__(self) -> None:
         if not (self.metres_per_degree > 0 and self.sample_step_m > 0 and self.delta_m >= 0):

@@ -9,6 +9,7 @@ import pytest
 
 from ml.geo import LocalFrame
 from ml.roadmap.align import build_map, join_stats, pin_joins
+from ml.roadmap.evidence import EvidenceConfig
 from ml.roadmap.export import centreline_geojson, centreline_lines_m
 from ml.roadmap.fit import MapBuildConfig, bucket_tracks, fit_initial, refit_with_neighbours
 from ml.roadmap.graph import Intersection, NodeIndex, RoadId, TurnId, merge_intersections
@@ -439,8 +440,12 @@ def test_a_pass_that_missed_a_node_draws_no_second_road() -> None:
     missed = _bulging_track(17.0, 16.0, rng)
     street = _bulging_track(40.0, 90.0, rng)
     a_c = RoadId("A", "C")
-    kept = build_map([*tracks, missed], idx, MapBuildConfig(duplicate_m=0.0))
+    # Without either filter: the one-pass road that shadows A -> B -> C is also a stray
+    # to ml.roadmap.evidence (issue 18), which would drop it too.
+    unfiltered = MapBuildConfig(duplicate_m=0.0, evidence=EvidenceConfig(min_off_share=0.0))
+    kept = build_map([*tracks, missed], idx, unfiltered)
     assert a_c in kept.segments  # the duplicate, without the filter
+    assert a_c not in build_map([*tracks, missed], idx, MapBuildConfig(duplicate_m=0.0)).segments
     deduped = build_map([*tracks, missed], idx, MapBuildConfig())
     assert a_c not in deduped.segments
     assert {RoadId("A", "B"), RoadId("B", "C")} <= set(deduped.segments)
