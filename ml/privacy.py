@@ -458,6 +458,20 @@ def detect_gray(gray: U8Array, config: PrivacyConfig) -> list[Box]:
 # --------------------------------------------------------------------------- blurring
 
 
+def grown_box(
+    box: Box, config: PrivacyConfig, scale_xy: tuple[float, float], size_px: tuple[int, int]
+) -> tuple[int, int, int, int]:
+    """The area blurred for a box: grown by the margin, scaled to an image of size_px
+    (width, height), clipped to it; (x0, y0, x1, y1), empty when x1 <= x0 or y1 <= y0."""
+    sx, sy = scale_xy
+    w, h = size_px
+    mx = config.margin_frac * (box.x1 - box.x0)
+    my = config.margin_frac * (box.y1 - box.y0)
+    x0, x1 = max(0, math.floor((box.x0 - mx) * sx)), min(w, math.ceil((box.x1 + mx) * sx))
+    y0, y1 = max(0, math.floor((box.y0 - my) * sy)), min(h, math.ceil((box.y1 + my) * sy))
+    return x0, y0, x1, y1
+
+
 def blur_boxes(
     image: U8Array,
     boxes: list[Box],
@@ -471,15 +485,10 @@ def blur_boxes(
         return image
     out = image.copy()
     h, w = image.shape[:2]
-    sx, sy = scale_xy
     for box in boxes:
-        mx = config.margin_frac * (box.x1 - box.x0)
-        my = config.margin_frac * (box.y1 - box.y0)
-        x0, x1 = max(0, math.floor((box.x0 - mx) * sx)), min(w, math.ceil((box.x1 + mx) * sx))
-        y0, y1 = max(0, math.floor((box.y0 - my) * sy)), min(h, math.ceil((box.y1 + my) * sy))
-        if x1 <= x0 or y1 <= y0:
-            continue
-        out[y0:y1, x0:x1] = _obscure(out[y0:y1, x0:x1], config.cells_per_side)
+        x0, y0, x1, y1 = grown_box(box, config, scale_xy, (w, h))
+        if x1 > x0 and y1 > y0:
+            out[y0:y1, x0:x1] = _obscure(out[y0:y1, x0:x1], config.cells_per_side)
     return out
 
 
