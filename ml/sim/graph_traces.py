@@ -200,6 +200,8 @@ def simulate_graph_traces(graph: RoadGraph, config: TraceSimConfig) -> list[SimT
     path."""
     if len(graph.edges) == 0:
         raise ValueError("the truth graph has no edges to drive")
+    # Routes and each trip's car and phone draw from their own streams: the same seed at
+    # another rate_hz drives the same routes (the phone draws as many numbers as it has fixes).
     rng = np.random.default_rng([config.seed, 18])
     ends = route_endpoints(graph)
     adj = _adjacency(graph)
@@ -218,7 +220,8 @@ def simulate_graph_traces(graph: RoadGraph, config: TraceSimConfig) -> list[SimT
             continue
         path = np.asarray(_path(pred.astype(np.int64), b), dtype=np.int64)
         start = FIRST_START_UNIX_S + TRIP_SPACING_S * len(traces)
-        trace = drive_route(graph.xy_m[path], config, start, rng, path)
+        trip_rng = np.random.default_rng([config.seed, 19, len(traces)])
+        trace = drive_route(graph.xy_m[path], config, start, trip_rng, path)
         if len(trace.t_s) >= 2:
             traces.append(trace)
     return traces

@@ -90,3 +90,16 @@ def test_xyt_files_read_back_as_the_benchmark_reads_them() -> None:
 def test_a_graph_too_small_for_the_trips_is_refused() -> None:
     with pytest.raises(ValueError, match="min_trip_m"):
         simulate_graph_traces(_street(), TraceSimConfig(trips=2, min_trip_m=5000.0))
+
+
+def test_another_rate_drives_the_same_routes() -> None:
+    g = RoadGraph.from_edges(
+        np.array([[0.0, 0.0], [500.0, 0.0], [500.0, 500.0], [0.0, 500.0]]),
+        np.array([[0, 1], [1, 2], [2, 3], [3, 0], [0, 2]]),
+        0.5,
+    )
+    fast = simulate_graph_traces(g, TraceSimConfig(trips=6, rate_hz=1.0, seed=8))
+    slow = simulate_graph_traces(g, TraceSimConfig(trips=6, rate_hz=0.2, seed=8))
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_array_equal(a.route_vertices, b.route_vertices)
+        assert len(b.t_s) < len(a.t_s)
