@@ -1,6 +1,6 @@
 """Maps from GPS on every data set (issue 18 item 4 and "Show"): data sets x builders.
 
-    .venv/bin/python bench/map_real.py            # the full table (~15 min on 2 cores)
+    .venv/bin/python bench/map_real.py            # the full table (see below for its time)
     .venv/bin/python bench/map_real.py --quick    # fewer trips, Chicago's first 150 trips
     make bench-map-real
 
@@ -25,6 +25,8 @@ roads the traces drive, in the data set's metric frame. Build time is the builde
 
 Writes bench/results/map_real.json (per data set and builder: geo_f1, topo_f1, their P and R,
 build_s) and bench/results/map_real.md. Simulated traces are cached under var/map_real/.
+Time: 26.5 min wall on the 2 shared cores at load ~15 (04:55 UTC run), of which the builds
+took 366 CPU s (Chicago's two navloc builds 264 of them); --quick is a few minutes.
 """
 
 from __future__ import annotations
