@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench bench-map-real load clean
+.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench bench-serve bench-map-real load clean
 
 venv: $(STAMP)
 
@@ -59,6 +59,11 @@ bench: venv
 # per request kind idle vs loaded, errors, lost/duplicated jobs -> bench/results/load.json.
 load: venv
 	$(BIN)/python bench/load.py $(LOAD_ARGS)
+
+# Inference latency, uploads beside it, 1 vs 2 workers, torch vs onnxruntime (issue 17);
+# BENCH_ARGS=--quick for a smoke run, --device cuda for the nets on a GPU.
+bench-serve: venv
+	$(BIN)/python bench/serve.py $(BENCH_ARGS)
 
 # Maps from GPS, data sets x builders (issue 18) -> bench/results/map_real.{json,md};
 # BENCH_ARGS=--quick for a smoke run. Reads ../shared/data/mapconstruction.
