@@ -1,20 +1,21 @@
-"""A served area for the inference route tests: a simulated town, prepared as the product's
-jobs would (ml.sim.prepared), a localizer (seg) and a navigator (ours) trained on it for a
-few dozen steps by the real trainer, exported, and registered as the area's active models.
+"""The served world of the inference route tests: ml/sim/served.py's simulated town with a
+localizer (seg) and a navigator (ours) trained on it for a few dozen steps by the real trainer
+and exported, registered under each test's fleet by app/served.py as the area's active map and
+models, the same code bench/serve.py serves.
 
-Built once per test session (`served` fixture, imported by the test modules that use it);
-each test then registers it under its own fleet (`register`).
+Built once per test run (`served`, a session fixture defined for tests/app in its conftest.py);
+each test then registers it under its own fleet (`register`, or the `reg` fixture).
 
 Also the rows every serving test writes as the product's jobs would leave them, in one place
 (test_models.py, test_models_train.py, the route tests): stored files (`file_entry`), an
 area (`add_area`, `area_around`), its map versions (`add_map_version`, `next_map_version`).
 """
 
+import dataclasses
 import io
 import json
 import os
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,102 +26,20 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker, session_scope
-from app.models import Area, MapVersion, ModelState, ModelVersion, utcnow
+from app.models import Area, MapVersion, utcnow
+from app.served import ServedArea, register_served
 from app.storage import storage_from_settings
-from ml import export, infer
+from ml import infer
 from ml.data.frames import FrameStore
-from ml.data.record import read_manifest
 from ml.geo import LocalFrame
 from ml.roadmap.map import RoadMap
 from ml.roadmap.mapjson import road_map_from_json
-from ml.sim.prepared import prepare_world
-from ml.sim.world import WorldConfig, simulate_world
-from ml.train import TrainConfig, train
+from ml.sim.served import Served, build_served, export_run, served_world
 from tests.conftest import FleetKeys
 
-WORLD = WorldConfig(
-    drives=3,
-    minutes=1.0,
-    seed=11,
-    width_px=160,
-    height_px=90,
-    plan_simulations=30,
-    test_share=0.34,
-    town="grid",
-)
-# Small and short, for 2 shared cores: a segmentation localizer on a 64 x 64 output grid
-# (a dot there is drawn after a few dozen steps), the paper's navigator for a handful.
-LOCALIZER_OPTIONS = {
-    "method": "seg",
-    "out_width_px": 64,
-    "out_height_px": 64,
-    "dot_radius_px": 8.0,
-    "width": 8,
-}
-LOCALIZER_STEPS = 120  # fewer leave the dots off the roads (no position to route from)
-NAVIGATOR_STEPS = 3
-RUN_FILES = ("checkpoint.pt", "config.json", "serving.json", "model.onnx")
+__all__ = ["Served", "export_run"]
 
-
-@dataclass(frozen=True)
-class Served:
-    prepared: Path
-    runs: dict[str, Path]  # kind -> run folder
-    test_frames: Path  # the held-out drive's frames folder
-    nodes: list[str]
-    # A training drive's frames: a net trained for a few dozen steps finds the dot on a good
-    # part of these, and on few held-out frames; the route tests need positions.
-    seen_frames: Path
-
-
-def export_run(run_dir: Path, first_frames: Path) -> None:
-    """serving.json and model.onnx (parity-checked against torch), as the train job writes."""
-    raw = infer.write_serving_spec(run_dir, first_frames)
-    if raw["kind"] == "localizer":
-        spec: Any = infer.localizer_spec(raw)
-        names = (export.LOCALIZER_INPUTS, export.LOCALIZER_OUTPUTS)
-    else:
-        spec = infer.navigator_spec(raw)
-        names = (export.NAVIGATOR_INPUTS, export.NAVIGATOR_OUTPUTS)
-    module = infer.load_module(run_dir)
-    export.export_checked(module, infer.example_inputs(spec), *names, run_dir / "model.onnx")
-
-
-def build_served(root: Path) -> Served:
-    simulate_world(WORLD, root / "world")
-    manifest = prepare_world(root / "world", root / "prepared", say=lambda message: None)
-    records = read_manifest(manifest)
-    first = next(r.frames_dir for r in records if r.split == "train")
-    runs = {}
-    for kind, options, steps in (
-        ("localizer", LOCALIZER_OPTIONS, LOCALIZER_STEPS),
-        ("navigator", {"method": "ours"}, NAVIGATOR_STEPS),
-    ):
-        config = TrainConfig(
-            task=kind,
-            task_options={**options, "manifest": str(manifest)},
-            steps=steps,
-            batch_size=8,
-            log_every=0,
-        )
-        runs[kind] = root / kind
-        train(config, runs[kind])
-        export_run(runs[kind], first)
-    road_map, _ = road_map_from_json(json.loads((root / "prepared" / "map.json").read_text()))
-    test = next(r.frames_dir for r in records if r.split == "test")
-    return Served(root / "prepared", runs, test, sorted(road_map.nodes.ids()), first)
-
-
-def _built(root: Path) -> Served | None:
-    """A world build_served finished in root before (its last file written), or None."""
-    if not (root / "navigator" / "model.onnx").is_file():
-        return None
-    records = read_manifest(root / "prepared" / "manifest.json")
-    road_map, _ = road_map_from_json(json.loads((root / "prepared" / "map.json").read_text()))
-    test = next(r.frames_dir for r in records if r.split == "test")
-    first = next(r.frames_dir for r in records if r.split == "train")
-    runs = {"localizer": root / "localizer", "navigator": root / "navigator"}
-    return Served(root / "prepared", runs, test, sorted(road_map.nodes.ids()), first)
+Registered = ServedArea  # area id, map version ids (oldest first), kind -> model id
 
 
 @pytest.fixture(scope="session")
@@ -129,7 +48,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Served:
     reuse across runs (it takes minutes on 2 shared cores)."""
     keep = os.environ.get("NAVLOC_TEST_SERVED_DIR")
     if keep:
-        return _built(Path(keep)) or build_served(Path(keep))
+        return served_world(Path(keep))
     return build_served(tmp_path_factory.mktemp("served"))
 
 
@@ -138,13 +57,6 @@ def frame_png(store: FrameStore, i: int) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(np.asarray(rgb)).save(buf, format="PNG")
     return buf.getvalue()
-
-
-@dataclass
-class Registered:
-    area_id: str
-    map_ids: list[str]
-    models: dict[str, str]  # kind -> model id
 
 
 # --------------------------------------------------------------------------- rows
@@ -255,46 +167,11 @@ def register(
     fleet: FleetKeys,
     served: Served,
     runs: dict[str, Path] | None = None,
-    config_names: dict[str, str] | None = None,
 ) -> Registered:
     """The prepared map as the area's active version 1 and the runs (default: both served
-    runs) as its active models."""
-    doc = json.loads((served.prepared / "map.json").read_text())
-    road_map, frame = road_map_from_json(doc)
-    names = {"localizer": "seg", "navigator": "ours", **(config_names or {})}
-    with session_scope(db(settings)) as session:
-        area = area_around(session, fleet.id, road_map, frame)
-        files = {
-            "map.json": file_entry(
-                settings, f"test/{area.id}/map.json", (served.prepared / "map.json").read_bytes()
-            )
-        }
-        version = add_map_version(session, area, 1, files)
-        models = {}
-        for kind, run in (runs or served.runs).items():
-            files = {
-                n: file_entry(settings, f"test/{area.id}/{kind}/{n}", (run / n).read_bytes())
-                for n in RUN_FILES
-            }
-            model = ModelVersion(
-                fleet_id=fleet.id,
-                area_id=area.id,
-                kind=kind,
-                config_name=names[kind],
-                version=1,
-                state=ModelState.active.value,
-                map_version_id=version.id,
-                map_version=1,
-                train_config={"task": kind},
-                drive_ids=[],
-                annotation_versions={},
-                files=files,
-                metrics={},
-            )
-            session.add(model)
-            session.flush()
-            models[kind] = model.id
-        return Registered(area.id, [version.id], models)
+    runs; their config name is the run's method) as its active models (app/served.py)."""
+    chosen = dataclasses.replace(served, runs=runs) if runs is not None else served
+    return register_served(settings, fleet.id, chosen)
 
 
 @pytest.fixture

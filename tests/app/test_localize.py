@@ -328,13 +328,7 @@ def test_a_posenet_localizer_serves_its_regression(
 
     spec = infer.read_serving_spec(posenet_run)
     assert spec["method"] == "posenet15"
-    reg = register(
-        settings,
-        fleet,
-        served,
-        runs={"localizer": posenet_run},
-        config_names={"localizer": "posenet15"},
-    )
+    reg = register(settings, fleet, served, runs={"localizer": posenet_run})
     model, road_map, _ = direct_localizer(served, posenet_run)
     module = infer.load_module(posenet_run)
     norm = grid_pose_norm(model.grid)
@@ -417,9 +411,7 @@ def test_a_posenet_on_a_road_is_localized_there(
     pinned = copy_tree(posenet_run, tmp_path / "pinned")
     _pin_output(pinned, x_m, y_m, heading_rad)
     export_run(pinned, served.seen_frames)
-    reg = register(
-        settings, fleet, served, runs={"localizer": pinned}, config_names={"localizer": "posenet17"}
-    )
+    reg = register(settings, fleet, served, runs={"localizer": pinned})
     store = FrameStore(served.seen_frames)
     for i in (0, len(store) // 2):
         body = post_frame(http, fleet, reg.area_id, frame_png(store, i)).json()
