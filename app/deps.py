@@ -14,24 +14,30 @@ from app.models import Role
 from app.storage import Storage
 
 
-def get_settings(request: Request) -> Settings:
+# The app-state lookups are `async def` on purpose: FastAPI runs a plain `def` dependency in
+# its thread pool, and these do no I/O, so each would cost a thread hop per request for nothing
+# (bench/serve.py found ~7 hops around a 3 ms forward pass).
+async def get_settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_storage(request: Request) -> Storage:
+async def get_storage(request: Request) -> Storage:
     storage: Storage = request.app.state.storage
     return storage
 
 
-def get_sessionmaker(request: Request) -> sessionmaker[Session]:
+async def get_sessionmaker(request: Request) -> sessionmaker[Session]:
     factory: sessionmaker[Session] = request.app.state.sessionmaker
     return factory
 
 
 def get_session(request: Request) -> Iterator[Session]:
-    """One transaction per request: commit on success, roll back on error (DESIGN.md #5)."""
-    with session_scope(get_sessionmaker(request)) as session:
+    """One transaction per request: commit on success, roll back on error (DESIGN.md #5).
+
+    A plain generator: its commit blocks on the database, so it runs in the thread pool."""
+    factory: sessionmaker[Session] = request.app.state.sessionmaker
+    with session_scope(factory) as session:
         yield session
 
 
@@ -42,7 +48,7 @@ StorageDep = Annotated[Storage, Depends(get_storage)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def get_jobs(request: Request) -> JobQueue:
+async def get_jobs(request: Request) -> JobQueue:
     jobs: JobQueue = request.app.state.jobs
     return jobs
 
