@@ -46,7 +46,7 @@ import numpy.typing as npt
 from pyproj import Transformer
 
 from ml.annotate import AnnotateConfig, smooth_track
-from ml.clean import CleanConfig
+from ml.clean import CleanConfig, split_at_long_steps
 from ml.geo import LocalFrame
 from ml.roadmap.align import build_map, join_stats
 from ml.roadmap.chicago import CHICAGO_CRS, extract_trips, read_trips, write_truth_csv
@@ -64,6 +64,10 @@ MAPEVAL = ROOT.parent / "shared" / "tools" / "mapeval"
 # The shuttle fixes are ~3 s apart with gaps up to 29 s (measured); the phone default of 5 s
 # would cut every trip into ~10 pieces and drop the ends of each at the node rims.
 MAX_GAP_S = 30.0
+# Consecutive fixes farther apart are a gap the smoother would draw through a block: the
+# distance between consecutive Chicago fixes is 24 / 29 / 33 / 44 m at its median / p90 / p99 /
+# p99.9 (the shuttles' ~3 s spacing), so 50 m is past every ordinary step (--smooth rts-split).
+MAX_BRIDGE_M = 50.0
 # Straight lines across a longer stretch cut corners by tens of metres: end the piece there.
 MAX_LINEAR_STEP_M = 150.0
 
@@ -104,10 +108,20 @@ def rts_pieces_m(track: Track, frame: LocalFrame, step_m: float) -> list[FloatAr
     return pieces
 
 
+def rts_split_pieces_m(track: Track, frame: LocalFrame, step_m: float) -> list[FloatArray]:
+    """rts_pieces_m on the pieces between fixes more than MAX_BRIDGE_M apart: such a gap is
+    left unjoined, not smoothed through the block (ml.clean.split_at_long_steps)."""
+    out: list[FloatArray] = []
+    for piece in split_at_long_steps(track, frame, MAX_BRIDGE_M):
+        if len(piece) >= CleanConfig().min_segment_fixes:
+            out.extend(rts_pieces_m(piece, frame, step_m))
+    return out
+
+
 def dense_tracks_m(
     trips: list[Track], frame: LocalFrame, smooth: str, step_m: float
 ) -> list[FloatArray]:
-    densify = rts_pieces_m if smooth == "rts" else linear_pieces_m
+    densify = {"rts": rts_pieces_m, "rts-split": rts_split_pieces_m}.get(smooth, linear_pieces_m)
     out: list[FloatArray] = []
     for track in trips:
         out.extend(p for p in densify(track, frame, step_m) if p.shape[0] >= 2)
@@ -224,7 +238,7 @@ def report_line(label: str, r: dict[str, Any]) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nodes", nargs="+", choices=("truth", "proposed"), default=["truth"])
-    ap.add_argument("--smooth", nargs="+", choices=("rts", "linear"), default=["rts"])
+    ap.add_argument("--smooth", nargs="+", choices=("rts", "rts-split", "linear"), default=["rts"])
     # 25 m: best GEO/TOPO F1 of 15/20/25/30 m on the first 100 trips (the fixes scatter
     # +-20 m, and a pass that cuts a corner outside a smaller disc skips the node).
     ap.add_argument("--radius-m", type=float, default=25.0, help="disc radius of truth nodes")

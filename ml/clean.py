@@ -9,6 +9,7 @@ far each GPS field is trusted; `fixes_from_track` applies it. The smoothers are 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -289,3 +290,34 @@ def _segments(
             for i in members:
                 reason[int(i)] = "short_segment"
     return segment_id
+
+
+def split_at_long_steps(track: Track, frame: LocalFrame, max_step_m: float) -> list[Track]:
+    """The track cut wherever two consecutive fixes lie more than max_step_m apart.
+
+    For map building from sparse fixes (issue 18): a smoother bridges a gap with a smooth
+    curve, which stays on the road while the fixes are a few seconds apart but runs through
+    the block once they are a block apart (a 20 s gap in Chicago's ~3 s shuttle fixes is
+    ~200 m, around a corner). Such a gap is left unjoined rather than drawn. Pieces keep
+    every field; a piece of one fix is kept too (callers drop what they cannot use).
+    """
+    if not (math.isfinite(max_step_m) and max_step_m > 0):
+        raise ValueError(f"max_step_m must be finite and > 0, got {max_step_m}")
+    x, y = frame.to_local(track.lat_deg, track.lon_deg)
+    step = np.hypot(np.diff(x), np.diff(y))
+    cut = np.flatnonzero(step > max_step_m) + 1
+    bounds = np.concatenate(([0], cut, [len(track)]))
+    return [
+        Track(
+            track.t_s[a:b],
+            track.lat_deg[a:b],
+            track.lon_deg[a:b],
+            track.alt_m[a:b],
+            track.speed_mps[a:b],
+            track.bearing_deg[a:b],
+            track.accuracy_m[a:b],
+            track.source_format,
+        )
+        for a, b in itertools.pairwise(bounds)
+        if b > a
+    ]
