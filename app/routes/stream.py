@@ -28,7 +28,8 @@ Protocol (JSON text messages and binary messages on one socket):
    `not_enough_history`); the problem /v1/navigate would answer otherwise.
    A frame that cannot be processed (not an image, empty, too large) is answered with
    `{"type": "error", "frame_seq", "problem", ...counters}`, and the socket stays open; so is a
-   malformed text message (without `frame_seq`).
+   malformed text message (without `frame_seq`), and so is a frame over the key's inference
+   rate (`rate_limited`, the limit /v1/localize counts against: NAVLOC_RATE_INFER_PER_S).
 5. Frames are never queued: while one frame is processed, a newer one replaces the waiting
    one, which is dropped. Every answer and frame error carries `dropped_since_last` (frames
    dropped since the previous answer or frame error), `dropped_total`, `frames_received` and
@@ -59,6 +60,7 @@ from app.auth import Principal, authenticate, check_role
 from app.db import session_scope
 from app.deps import _bearer as bearer_token  # the HTTP routes' header rule, reused
 from app.errors import Problem
+from app.ratelimit import RateKind, enforce_rate_limit
 from app.routes.localize import SESSION_PATTERN
 from app.runtime.service import (
     Runtime,
@@ -260,12 +262,19 @@ def start_stream(
 
 
 def process_frame(
-    factory: sessionmaker[Session], runtime: Runtime, state: StreamState, frame: Frame
+    factory: sessionmaker[Session],
+    runtime: Runtime,
+    state: StreamState,
+    frame: Frame,
+    app: Any = None,
 ) -> dict[str, Any]:
     """One frame -> its answer (in a worker thread). Raises _Fatal when the key no longer
-    holds, Problem when the frame cannot be processed."""
+    holds, Problem when the frame cannot be processed or is over the key's inference rate
+    (`app`'s limiter, the one /v1/localize charges: a stream is no way around it)."""
     with session_scope(factory) as session:
         principal = _authorize(session, state.token)
+        if app is not None:
+            enforce_rate_limit(app, principal, RateKind.infer)
         image = decode_image(frame.data, "frame")
         loc = serving(session, runtime, principal.fleet_id, state.area_id, "localizer")
         key = session_key(principal.fleet_id, state.area_id, state.session_id)
@@ -463,7 +472,9 @@ async def _process_loop(
 ) -> None:
     while (frame := await slot.take()) is not None:
         try:
-            answer = await anyio.to_thread.run_sync(process_frame, factory, runtime, state, frame)
+            answer = await anyio.to_thread.run_sync(
+                process_frame, factory, runtime, state, frame, sock.websocket.app
+            )
         except _Fatal as fatal:
             await sock.refuse(fatal.problem)
             scope.cancel()

@@ -292,3 +292,28 @@ def test_bad_frames_get_an_error_and_the_stream_goes_on(
     answer = _recv(started)
     assert answer["type"] == "answer" and answer["frame_seq"] == 3
     assert answer["localization"]["model"]["map_version"] == 1
+
+
+def test_frames_over_the_keys_inference_rate_get_rate_limited(
+    settings: Settings, fleet: FleetKeys, reg: Registered, served: Served
+) -> None:
+    """The stream charges each frame to the key's inference limit, as /v1/localize does:
+    with a burst of 2 and a rate of one frame per ~17 minutes, the third frame is refused
+    with the limit's problem, and the socket stays open."""
+    limited = settings.model_copy(update={"rate_infer_per_s": 0.001, "rate_infer_burst": 2})
+    store = FrameStore(served.seen_frames)
+    with serve_in_thread(create_app(limited)) as url:
+        ws_url = url.replace("http://", "ws://") + "/v1/stream"
+        with _open(ws_url, fleet.driver) as ws:
+            assert _start(ws, reg.area_id)["type"] == "ready"
+            kinds = []
+            for i in range(3):
+                ws.send(frame_png(store, i))
+                kinds.append(_recv(ws))
+            assert [k["type"] for k in kinds] == ["answer", "answer", "error"], kinds
+            problem = kinds[2]["problem"]
+            assert (problem["status"], problem["code"]) == (429, "rate_limited"), problem
+            assert problem["fix"]
+            assert kinds[2]["frames_answered"] == 3 and kinds[2]["dropped_total"] == 0
+            ws.send(json.dumps({"type": "settings", "smoothing": "kalman"}))
+            assert _recv(ws)["problem"]["field"] == "smoothing"  # still open
