@@ -15,10 +15,12 @@ the rule is fitted:
   on proposed nodes; there a rare road is *real* when 80 % of its judged samples lie within
   10 m of the town's true centrelines (tuning on the simulation is allowed: no real truth).
 
-    .venv/bin/python bench/map_evidence.py --chicago-map /tmp/chi/full_map.pkl \\
+    .venv/bin/python bench/map_chicago.py --nodes proposed --keep-full --out /tmp/chi
+    .venv/bin/python bench/map_evidence.py --chicago-map /tmp/chi/full_proposed_rts.pkl \\
         --world /tmp/mw --json bench/results/map_evidence.json
 
-The Chicago map pickle is what ``bench/map_chicago.py --nodes proposed --keep-full`` writes.
+--world is bench/map_world.py's GPS-only world folder (20 drives x 10 min, seed 2026: simulated
+there on first use and cached); its map is built here on proposed nodes, without judging.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ import argparse
 import json
 import pickle
 import sys
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # map_world, for --world
 
 from ml.roadmap.evidence import EvidenceConfig, judge_rare_roads
 from ml.roadmap.graph import RoadId
@@ -43,7 +45,7 @@ from ml.roadmap.map import RoadMap
 
 FloatArray = npt.NDArray[np.float64]
 NEAR_M = (8.0, 12.0, 16.0, 20.0)
-SHARES = tuple(round(s, 2) for s in np.arange(0.0, 1.0001, 0.1))
+SHARES = tuple(round(float(s), 2) for s in np.arange(0.0, 1.0001, 0.1))
 COVER = 0.8  # share of a road's judged samples a supporting trace (or the truth) must cover
 
 
@@ -134,10 +136,36 @@ def rare_roads(road_map: RoadMap) -> list[RoadId]:
     return [e.road for e in judge_rare_roads(road_map.segments, EvidenceConfig())]
 
 
+def world_map(folder: Path) -> tuple[RoadMap, FloatArray]:
+    """The GPS-only drive world's map on proposed nodes, unjudged, and its true centrelines
+    as points every 2 m (local frame)."""
+    import map_world  # type: ignore[import-not-found]
+
+    from ml.roadmap.align import build_map
+    from ml.roadmap.fit import MapBuildConfig
+    from ml.roadmap.graph import NodeIndex
+    from ml.roadmap.proposals import propose_nodes
+
+    world = map_world.cached_gps_world(20, 10.0, 2026, folder)
+    nodes = NodeIndex.build(propose_nodes(world.gps_tracks_m))
+    config = MapBuildConfig(evidence=EvidenceConfig(min_off_share=0.0))
+    road_map = build_map(world.gps_tracks_m, nodes, config)
+    pts = []
+    for f in json.loads(world.centreline.read_text())["features"]:
+        c = np.asarray(f["geometry"]["coordinates"], dtype=np.float64)
+        x, y = world.frame.to_local(c[:, 1], c[:, 0])
+        xy = np.stack((x, y), axis=1)
+        s = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))))
+        q = np.arange(0.0, s[-1] + 1e-9, 2.0)
+        pts.append(np.stack([np.interp(q, s, xy[:, k]) for k in range(2)], axis=1))
+    return road_map, np.concatenate(pts)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--chicago-map", type=Path, help="pickle of (RoadMap, tracks) unfiltered")
     ap.add_argument("--world-map", type=Path, help="pickle of (RoadMap, truth points (N, 2))")
+    ap.add_argument("--world", type=Path, help="bench/map_world.py GPS-only world folder")
     ap.add_argument("--support-m", type=float, default=8.0)
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
@@ -152,6 +180,9 @@ def main() -> int:
         report("chicago (confirmed by another trip)", rows, len(roads), km)
         out["chicago"] = {"rare_roads": len(roads), "rare_km": round(km, 2),
                           "confirmed": sum(label.values()), "sweep": rows}  # fmt: skip
+    if a.world and not a.world_map:
+        a.world_map = a.world / "evidence_map.pkl"
+        a.world_map.write_bytes(pickle.dumps(world_map(a.world)))
     if a.world_map:
         road_map, truth_xy = pickle.loads(a.world_map.read_bytes())
         roads = rare_roads(road_map)
@@ -163,7 +194,6 @@ def main() -> int:
                         "real": sum(label.values()), "sweep": rows}  # fmt: skip
     if a.json:
         a.json.write_text(json.dumps(out, indent=1) + "\n")
-    _ = replace
     return 0
 
 

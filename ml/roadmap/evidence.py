@@ -4,9 +4,10 @@ traces otherwise (issue 18, item 2).
 A fleet drives most roads many times, but a map from crowd-sourced GPS must also carry the
 side street one driver took once. Dropping every road driven fewer than three times (issue 6)
 lost 11.7 of Chicago's 48.4 km of driven truth (bench/results/map_diagnose_chicago.json). Kept
-unfiltered, the one-pass "roads" added 34 km of map of which most is no road: a pass whose
-GPS error carried it along a busy road a lane or a block off, a detour drawn through a node
-it missed, a straight smoothing chord across a long gap in the fixes.
+unfiltered, the roads driven once or twice there are 188 roads, 32.9 km, of which about 6.7 km
+lie on an OSM road: the rest are a pass whose GPS error carried it along a busy road a lane or
+a block off, a detour drawn through a node it missed, or the shuttles' loops through parking
+lots and campus paths.
 
 What tells the two apart without a truth map is the rest of the map: a real road driven once
 runs where no other road runs (except at its ends, where it meets them), while a stray trace
@@ -19,9 +20,15 @@ times is judged against the confirmed roads (driven at least that often):
   it is kept whatever its share: one road driven both ways is one centreline with two
   directed segments, and its rare direction is as real as the busy one.
 
-Both thresholds are measured (bench/map_evidence.py: a sweep on the simulated town and on
-Chicago's own traces, the second half of the trips confirming roads the first half drove
-once), not picked.
+What was measured (bench/map_evidence.py, bench/results/map_evidence.json): on the simulated
+town (20 drives x 10 min, seed 2026, proposed nodes) only one road is rare and it is real, so
+every setting keeps it; on Chicago, labelled by its own traces (a rare road is confirmed when
+another trip runs along it), no setting of near_m / min_off_share beats keeping every rare
+road (F1 0.39 at share 0, 0.35 at the default 0.5): Chicago's non-roads are off every road as
+much as its side streets are. The defaults are the midpoint between the stray and the street
+of tests/ml/roadmap/test_evidence.py (shares < 0.2 and > 0.5), not a fit. Against Chicago's
+truth (validation only): GEO / TOPO F1 0.575 / 0.526 keeping every rare road, 0.589 / 0.540
+judged, 0.638 / 0.621 with no rare road at all.
 """
 
 from __future__ import annotations
