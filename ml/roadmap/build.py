@@ -20,7 +20,7 @@ import math
 import shutil
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
 
@@ -28,6 +28,7 @@ import numpy as np
 
 from ml.geo import LocalFrame
 from ml.roadmap.align import build_map_aligned, join_stats
+from ml.roadmap.evidence import BranchConfig
 from ml.roadmap.export import centreline_geojson
 from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
@@ -61,6 +62,11 @@ class AreaMapConfig:
     build: MapBuildConfig = field(default_factory=MapBuildConfig)
     proposal: ProposalConfig = field(default_factory=ProposalConfig)
     sample_dt_s: float = MAP_SAMPLE_DT_S
+    # On proposed nodes (no admin list), nodes are also added where a road driven once or
+    # twice leaves a confirmed one (ml.roadmap.evidence.branch_points), unless build.branch
+    # says otherwise: Chicago, rare roads judged, GEO / TOPO F1 0.589 / 0.540 -> 0.620 / 0.563.
+    # An admin's list is the admin's word: no node is added to it.
+    branch_proposed: BranchConfig | None = field(default_factory=BranchConfig)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.sample_dt_s) and 0 < self.sample_dt_s <= 1.0):
@@ -307,7 +313,10 @@ def _build_into(
             next_number,
         )
     say(0.5, f"fitting segments between {len(use)} nodes")
-    road_map, aligned = build_map_aligned(tracks, NodeIndex.build(use), conf.build)
+    build = conf.build
+    if node_source == "proposed" and build.branch is None:
+        build = replace(build, branch=conf.branch_proposed)
+    road_map, aligned = build_map_aligned(tracks, NodeIndex.build(use), build)
     if not road_map.segments:
         raise AreaMapError(
             f"area {area.area_id}: no road between two nodes was driven", proposed, next_number
