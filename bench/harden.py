@@ -122,8 +122,9 @@ def fuzz() -> dict[str, Any]:
 
 
 def authz() -> dict[str, Any]:
-    served = WORK / "served"  # the trained test world, built once and kept between runs
-    cases = run_pytest("tests/app/test_roles.py", {"NAVLOC_TEST_SERVED_DIR": str(served)})
+    # The trained test world, built once and kept between runs (or the one the caller names).
+    served = os.environ.get("NAVLOC_TEST_SERVED_DIR") or str(WORK / "served")
+    cases = run_pytest("tests/app/test_roles.py", {"NAVLOC_TEST_SERVED_DIR": served})
     routes = [c for c in cases if c.values("cells")]
     return {
         "routes": len(routes),
@@ -184,13 +185,28 @@ def _bench_json(script: str, result: str, args: list[str]) -> dict[str, Any]:
 
 def load() -> dict[str, Any]:
     data = _bench_json("bench/load.py", "load.json", [])
-    return {k: data[k] for k in ("phones", "errors", "kinds") if k in data} | {
-        k: v for k, v in data.items() if k in ("lost_jobs", "duplicated_jobs")
-    }
+    return load_figures(data)
+
+
+def load_figures(data: dict[str, Any]) -> dict[str, Any]:
+    keep = (
+        "phones",
+        "errors",
+        "lost_jobs",
+        "duplicated_jobs",
+        "max_get_p99_loaded_over_idle",
+        "goal_met",
+        "load_average_at_start",
+        "kinds",
+    )
+    return {k: data[k] for k in keep if k in data}
 
 
 def privacy() -> dict[str, Any]:
-    data = _bench_json("bench/privacy.py", "privacy.json", [])
+    return privacy_figures(_bench_json("bench/privacy.py", "privacy.json", []))
+
+
+def privacy_figures(data: dict[str, Any]) -> dict[str, Any]:
     keep = ("faces_recall", "plates_recall", "images", "faces", "plates", "missed")
     return {k: data[k] for k in keep if k in data}
 
@@ -205,6 +221,11 @@ PARTS: dict[str, Callable[[], dict[str, Any]]] = {
     "deletion": deletion,
 }
 DEFAULT_PARTS = ("tus_cut", "load", "privacy")  # the ones CI does not run on every push
+# --reuse: these parts' own benchmarks wrote their JSON already (same commit): fold it in.
+REUSABLE: dict[str, tuple[str, Callable[[dict[str, Any]], dict[str, Any]]]] = {
+    "load": ("load.json", load_figures),
+    "privacy": ("privacy.json", privacy_figures),
+}
 
 
 def _commit() -> str:
@@ -239,6 +260,11 @@ def main() -> None:
         default=",".join(DEFAULT_PARTS),
         help=f"comma-separated, of {', '.join(PARTS)}; or 'all'",
     )
+    parser.add_argument(
+        "--reuse",
+        action="store_true",
+        help="take load and privacy from bench/results/{load,privacy}.json instead of rerunning",
+    )
     args = parser.parse_args()
     parts = list(PARTS) if args.parts == "all" else args.parts.split(",")
     unknown = set(parts) - set(PARTS)
@@ -248,7 +274,12 @@ def main() -> None:
     commit = _commit()
     for part in parts:
         started = time.monotonic()
-        entry = PARTS[part]()
+        if args.reuse and part in REUSABLE:
+            name, figures_of = REUSABLE[part]
+            entry = figures_of(json.loads((RESULTS / name).read_text()))
+            entry["source"] = f"bench/results/{name}"
+        else:
+            entry = PARTS[part]()
         entry["s"] = round(time.monotonic() - started, 1)
         entry["commit"] = commit
         entry["measured_at"] = datetime.now(UTC).isoformat(timespec="seconds")
