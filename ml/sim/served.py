@@ -42,6 +42,11 @@ LOCALIZER_OPTIONS: dict[str, Any] = {
 NAVIGATOR_OPTIONS: dict[str, Any] = {"method": "ours"}
 LOCALIZER_STEPS = 120  # fewer leave the dots off the roads (no position to route from)
 NAVIGATOR_STEPS = 3
+# The nets the product trains by default (ml/tasks/localizer.py: a 128 x 128 output, width 16;
+# ml/tasks/navigator.py's paper net, which the tiny world already serves): what serving costs
+# a driver, beside the tiny nets' floor.
+DEFAULT_LOCALIZER_OPTIONS: dict[str, Any] = {"method": "seg"}
+DEFAULT_LOCALIZER_STEPS = 150
 # A run's files a served model needs (app/registry.py names them the same).
 RUN_FILES = ("checkpoint.pt", "config.json", "serving.json", "model.onnx")
 KINDS = ("localizer", "navigator")
@@ -106,12 +111,36 @@ def _served(root: Path) -> Served:
     )
 
 
-def build_served(root: Path, config: ServedConfig | None = None) -> Served:
-    """Simulate, prepare, train and export into root (minutes on 2 cores)."""
+def default_nets() -> ServedConfig:
+    """The served world's town with the product's default localizer (see DEFAULT_...)."""
+    return ServedConfig(
+        localizer_options=dict(DEFAULT_LOCALIZER_OPTIONS),
+        localizer_steps=DEFAULT_LOCALIZER_STEPS,
+    )
+
+
+def build_served(
+    root: Path, config: ServedConfig | None = None, reuse: Served | None = None
+) -> Served:
+    """Simulate, prepare, train and export into root (minutes on 2 cores). reuse: a world
+    built before whose simulated and prepared town (the same WorldConfig) is linked instead of
+    simulated again, so only the nets are trained."""
     cfg = config or ServedConfig()
     root = Path(root)
-    simulate_world(cfg.world, root / "world")
-    manifest = prepare_world(root / "world", root / "prepared", say=lambda message: None)
+    root.mkdir(parents=True, exist_ok=True)
+    if reuse is not None:
+        # Symlinks: the prepared manifest names its drives relative to itself.
+        for name, target in (
+            ("world", reuse.prepared.parent / "world"),
+            ("prepared", reuse.prepared),
+        ):
+            link = root / name
+            if not link.exists():
+                link.symlink_to(target.resolve(), target_is_directory=True)
+        manifest = root / "prepared" / "manifest.json"
+    else:
+        simulate_world(cfg.world, root / "world")
+        manifest = prepare_world(root / "world", root / "prepared", say=lambda message: None)
     first = next(r.frames_dir for r in read_manifest(manifest) if r.split == "train")
     for kind, options, steps in (
         ("localizer", cfg.localizer_options, cfg.localizer_steps),
@@ -136,6 +165,8 @@ def built_served(root: Path) -> Served | None:
     return _served(Path(root))
 
 
-def served_world(root: Path, config: ServedConfig | None = None) -> Served:
-    """The world built in root before, else built there now."""
-    return built_served(root) or build_served(root, config)
+def served_world(
+    root: Path, config: ServedConfig | None = None, reuse: Served | None = None
+) -> Served:
+    """The world built in root before, else built there now (on reuse's town, if given)."""
+    return built_served(root) or build_served(root, config, reuse)
