@@ -23,11 +23,12 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import numpy.typing as npt
 from PIL import Image, UnidentifiedImageError
-from sqlalchemy.orm import Session
+from sqlalchemy import and_, select
+from sqlalchemy.orm import Session, aliased
 
 from app import areas, registry
 from app.errors import Problem
-from app.models import Area, MapVersion, ModelVersion
+from app.models import Area, MapVersion, ModelState, ModelVersion
 from app.runtime.maps import MAP_DOCUMENT, LoadedMap, MapCache, route_geojson
 from app.runtime.models import ModelCache, ModelRef
 from app.runtime.sessions import SessionStore
@@ -98,6 +99,7 @@ class Runtime:
     models: ModelCache
     sessions: SessionStore
     filters: FilterTemplates = field(default_factory=FilterTemplates)
+    rows: "ServingRows" = field(default_factory=lambda: ServingRows())
 
 
 # --------------------------------------------------------------------------- frames
@@ -196,29 +198,117 @@ class Serving:
         )
 
 
+class ServingRows:
+    """(area id, active map version id, active model id) -> those rows, loaded once: map and
+    model versions are immutable in every field serving reads (files, versions, the map a
+    model learned), and of the area only its id is read. The ids are looked up on every
+    request, so a promotion, a rollback or a new active map is a new key, served at once;
+    least recently used evicted."""
+
+    def __init__(self, size: int = 64) -> None:
+        self.size = size
+        self._items: collections.OrderedDict[tuple[str, str, str], _Rows] = (
+            collections.OrderedDict()
+        )
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple[str, str, str], load: "Callable[[], _Rows]") -> "_Rows":
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+        rows = load()  # outside the lock: a race loads the same rows twice, harmlessly
+        with self._lock:
+            self._items[key] = rows
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return rows
+
+
+@dataclass(frozen=True)
+class _Rows:
+    area: Area
+    active: MapVersion
+    model: ModelVersion
+    learned: MapVersion | None  # the map version the model learned, when recorded
+
+
+# Module-level alias: one statement shape, so SQLAlchemy's compiled cache serves every call.
+_ACTIVE_MAP = aliased(MapVersion, name="active_map")
+
+
+def _serving_ids(
+    session: Session, fleet_id: str, area_id: str, kind: str
+) -> tuple[str, str | None, str | None] | None:
+    """(area id, active map version id, active `kind` model id) in one indexed query of ids
+    only, or None for no such area in the fleet."""
+    row = session.execute(
+        select(Area.id, _ACTIVE_MAP.id, ModelVersion.id)
+        .outerjoin(_ACTIVE_MAP, and_(_ACTIVE_MAP.area_id == Area.id, _ACTIVE_MAP.active.is_(True)))
+        .outerjoin(
+            ModelVersion,
+            and_(
+                ModelVersion.area_id == Area.id,
+                ModelVersion.kind == kind,
+                ModelVersion.state == ModelState.active.value,
+            ),
+        )
+        .where(Area.id == area_id, Area.fleet_id == fleet_id)
+    ).first()
+    return None if row is None else (row[0], row[1], row[2])
+
+
+def _load_rows(session: Session, area_id: str, active_id: str, model_id: str) -> _Rows:
+    area = session.get(Area, area_id)
+    active = session.get(MapVersion, active_id)
+    model = session.get(ModelVersion, model_id)
+    if area is None or active is None or model is None:  # deleted since the ids were read
+        raise Problem(
+            409,
+            "serving_changed",
+            f"Area {area_id!r}'s active map or model changed during the request.",
+            fix="Send the request again.",
+            field="area_id",
+        )
+    learned = session.get(MapVersion, model.map_version_id) if model.map_version_id else None
+    return _Rows(area, active, model, learned)
+
+
 def serving(session: Session, runtime: Runtime, fleet_id: str, area_id: str, kind: str) -> Serving:
-    area = areas.get_area(session, fleet_id, area_id)
-    active = areas.require_active(session, area)
-    model = registry.active_model(session, area.id, kind)
-    if model is None:
+    """The area, its active map and its active `kind` model with the map that model learned.
+    One query of ids per request (four ORM loads before: ~2 ms of a localize's CPU, more than
+    the net's forward pass), the rows themselves from runtime.rows; the refusals are
+    areas.get_area's (404) and require_active's (409)."""
+    ids = _serving_ids(session, fleet_id, area_id, kind)
+    if ids is None:
+        areas.get_area(session, fleet_id, area_id)  # raises its 404
+        raise AssertionError("unreachable: get_area found no area above")
+    found_area, active_id, model_id = ids
+    if active_id is None:
+        areas.require_active(session, areas.get_area(session, fleet_id, area_id))  # its 409
+        raise AssertionError("unreachable: require_active found no active map above")
+    if model_id is None:
         raise Problem(
             409,
             "no_active_model",
-            f"Area {area.id!r} has no active {kind} yet.",
-            fix=f"Train one (POST /v1/areas/{area.id}/train) and promote it "
+            f"Area {found_area!r} has no active {kind} yet.",
+            fix=f"Train one (POST /v1/areas/{found_area}/train) and promote it "
             "(POST /v1/models/{id}/promote).",
             field="area_id",
         )
-    active_map = runtime.maps.get(active.id, active.files[MAP_DOCUMENT]["storage_key"])
-    learned = session.get(MapVersion, model.map_version_id) if model.map_version_id else None
+    rows = runtime.rows.get(
+        (found_area, active_id, model_id),
+        lambda: _load_rows(session, found_area, active_id, model_id),
+    )
+    active_map = runtime.maps.get(rows.active.id, rows.active.files[MAP_DOCUMENT]["storage_key"])
     # The model decodes on the grid of the map it learned (its output grid is that map's
     # extent); positions and routes are then on the active map, in the same area frame.
     model_map = (
-        runtime.maps.get(learned.id, learned.files[MAP_DOCUMENT]["storage_key"])
-        if learned is not None
+        runtime.maps.get(rows.learned.id, rows.learned.files[MAP_DOCUMENT]["storage_key"])
+        if rows.learned is not None
         else active_map
     )
-    return Serving(area, active, active_map, model, model_map)
+    return Serving(rows.area, rows.active, active_map, rows.model, model_map)
 
 
 def model_ref(model: ModelVersion) -> ModelRef:
