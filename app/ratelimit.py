@@ -30,6 +30,7 @@ from enum import StrEnum
 from typing import Any, Protocol
 
 from fastapi import Depends, Request
+from starlette.concurrency import run_in_threadpool
 
 from app.auth import Principal
 from app.config import Settings
@@ -220,12 +221,22 @@ def enforce_rate_limit(app: Any, principal: Principal, kind: RateKind) -> None:
     )
 
 
-def limit_uploads(request: Request, principal: DeviceAuth) -> None:
-    enforce_rate_limit(request.app, principal, RateKind.upload)
+async def _enforce(app: Any, principal: Principal, kind: RateKind) -> None:
+    # `async def` dependencies: the in-process buckets are a dict under a lock, so as plain
+    # defs each request paid a thread-pool hop for microseconds of work; Redis is I/O, so
+    # that store alone still runs in the pool.
+    if isinstance(limiter_of(app).store, MemoryBuckets):
+        enforce_rate_limit(app, principal, kind)
+    else:
+        await run_in_threadpool(enforce_rate_limit, app, principal, kind)
 
 
-def limit_inference(request: Request, principal: DriverAuth) -> None:
-    enforce_rate_limit(request.app, principal, RateKind.infer)
+async def limit_uploads(request: Request, principal: DeviceAuth) -> None:
+    await _enforce(request.app, principal, RateKind.upload)
+
+
+async def limit_inference(request: Request, principal: DriverAuth) -> None:
+    await _enforce(request.app, principal, RateKind.infer)
 
 
 UploadRateLimit = Depends(limit_uploads)

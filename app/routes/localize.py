@@ -4,7 +4,8 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, File, Form, Request, UploadFile
 
-from app.deps import DriverAuth, SessionDep
+from app.db import session_scope
+from app.deps import DriverAuth, SessionFactoryDep
 from app.errors import problems
 from app.ratelimit import InferRateLimit
 from app.runtime.service import Runtime, decode_image, localize, serving
@@ -67,7 +68,7 @@ FRAME_PROBLEMS = problems(404, 409, 413, 415)
 def localize_frame(
     request: Request,
     principal: DriverAuth,
-    session: SessionDep,
+    factory: SessionFactoryDep,
     frame: FrameFile,
     area_id: AreaField,
     session_id: SessionField = None,
@@ -79,6 +80,10 @@ def localize_frame(
     why. A plain `def`: FastAPI runs it, and the net, in its thread pool."""
     image = decode_image(frame.file.read(), "frame")
     runtime = runtime_of(request)
-    found = serving(session, runtime, principal.fleet_id, area_id, "localizer")
+    # The transaction is opened here, in the route's thread, not by SessionDep: its
+    # generator's enter and exit would be two more thread-pool hops per request, for one
+    # read-only query. It ends (commits) before the net runs.
+    with session_scope(factory) as session:
+        found = serving(session, runtime, principal.fleet_id, area_id, "localizer")
     key = session_key(principal.fleet_id, found.area.id, session_id) if session_id else None
     return localize(found, runtime, image, key, session_id, t_s, smoothing).read

@@ -4,7 +4,8 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Request, UploadFile
 
-from app.deps import DriverAuth, SessionDep
+from app.db import session_scope
+from app.deps import DriverAuth, SessionFactoryDep
 from app.errors import Problem
 from app.ratelimit import InferRateLimit
 from app.routes.localize import (
@@ -40,7 +41,7 @@ router = APIRouter(tags=["guidance"])
 def navigate(
     request: Request,
     principal: DriverAuth,
-    session: SessionDep,
+    factory: SessionFactoryDep,
     frame: FrameFile,
     area_id: AreaField,
     destination: Annotated[str, Form(description="The node id to drive to.")],
@@ -71,17 +72,21 @@ def navigate(
             field="past",
         )
     runtime = runtime_of(request)
-    nav = serving(session, runtime, principal.fleet_id, area_id, "navigator")
-    if not past_given and not session_id:
-        raise Problem(
-            409,
-            "not_enough_history",
-            "The navigator needs 3 past frames, and neither `past` nor a `session` was given.",
-            fix="Send `past` (3 frames), or keep sending frames with the same `session` "
-            "(to /v1/localize or here) for 2 s first.",
-            field="past",
-        )
-    loc = serving(session, runtime, principal.fleet_id, area_id, "localizer")
+    # The transaction is opened here, in the route's thread, not by SessionDep: its
+    # generator's enter and exit would be two more thread-pool hops per request, for two
+    # read-only queries. It ends (commits) before the nets run.
+    with session_scope(factory) as session:
+        nav = serving(session, runtime, principal.fleet_id, area_id, "navigator")
+        if not past_given and not session_id:
+            raise Problem(
+                409,
+                "not_enough_history",
+                "The navigator needs 3 past frames, and neither `past` nor a `session` was given.",
+                fix="Send `past` (3 frames), or keep sending frames with the same `session` "
+                "(to /v1/localize or here) for 2 s first.",
+                field="past",
+            )
+        loc = serving(session, runtime, principal.fleet_id, area_id, "localizer")
     check_destination(nav, destination)
     key = session_key(principal.fleet_id, nav.area.id, session_id) if session_id else None
     located = localize(loc, runtime, image, key, session_id, t_s, smoothing)
