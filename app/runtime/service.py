@@ -322,7 +322,9 @@ def model_ref(model: ModelVersion) -> ModelRef:
 class Located:
     read: LocalizationRead
     pose: tuple[float, float, float] | None  # x_m, y_m, heading_rad on the active map
-    gray: list[tuple[float, U8Array]]  # the session's kept gray frames before this one
+    # The session's kept gray frames before this one, as stored (base64 of raw uint8): only
+    # /v1/navigate reads pixels, of 3 of them (decode_gray).
+    gray: list[tuple[float, str]]
 
 
 def _observations(state: dict[str, Any], t_s: float) -> "list[Observation]":
@@ -337,14 +339,15 @@ def _observations(state: dict[str, Any], t_s: float) -> "list[Observation]":
     return [o for o in obs if t_s - HISTORY_S <= o.t_s < t_s]
 
 
-def _gray_frames(state: dict[str, Any], t_s: float) -> list[tuple[float, U8Array]]:
+def _gray_frames(state: dict[str, Any], t_s: float) -> list[tuple[float, str]]:
+    """The kept gray frames still within GRAY_KEEP_S before t_s, left encoded: decoding and
+    re-encoding all ~13 of them on every frame cost ~1.5 ms of a session's localize."""
+    return [(float(t), b64) for t, b64 in state.get("gray", []) if t_s - GRAY_KEEP_S <= t < t_s]
+
+
+def decode_gray(b64: str) -> U8Array:
     h, w = GRAY_HW_PX
-    out = []
-    for t, b64 in state.get("gray", []):
-        if t_s - GRAY_KEEP_S <= t < t_s:
-            raw = np.frombuffer(base64.b64decode(b64), dtype=np.uint8)
-            out.append((float(t), raw.reshape(h, w)))
-    return out
+    return np.frombuffer(base64.b64decode(b64), dtype=np.uint8).reshape(h, w)
 
 
 def smoothing_of(requested: str | None, model: "LoadedLocalizer") -> Smoothing:
@@ -463,10 +466,10 @@ def localize(
             else None
         )
     if session_key:
-        kept = [*gray, (t, infer.to_gray(image, GRAY_HW_PX))]
+        this_gray = base64.b64encode(infer.to_gray(image, GRAY_HW_PX).tobytes()).decode()
         new_state: dict[str, Any] = {
             "obs": [o.__dict__ for o in history],
-            "gray": [[gt, base64.b64encode(g.tobytes()).decode()] for gt, g in kept],
+            "gray": [[gt, g] for gt, g in [*gray, (t, this_gray)]],
         }
         if ours4_entry is not None:
             new_state["ours4"] = ours4_entry
@@ -544,7 +547,7 @@ def past_offsets_s(serving_: Serving, runtime: Runtime) -> tuple[float, ...]:
 
 
 def past_from_session(
-    gray: list[tuple[float, U8Array]], t_s: float, offsets_s: tuple[float, ...]
+    gray: list[tuple[float, str]], t_s: float, offsets_s: tuple[float, ...]
 ) -> list[U8Array] | None:
     """The kept gray frames nearest t - offset for each of the navigator's past offsets
     (in that order), or None when one is missing."""
@@ -555,7 +558,7 @@ def past_from_session(
         t, frame = min(gray, key=lambda g: abs(g[0] - (t_s - offset)))
         if abs(t - (t_s - offset)) > PAST_TOLERANCE_S:
             return None
-        out.append(frame)
+        out.append(decode_gray(frame))
     return out
 
 
