@@ -2,12 +2,17 @@
 forward pass, under uploads, with 1 and 2 workers, and torch against onnxruntime.
 
     python bench/serve.py [--quick] [--device cpu|cuda] [--backend onnx|torch] [--requests 200]
+                          [--nets both|tiny|default]
     make bench-serve BENCH_ARGS=--quick
 
 The served world is ml/sim/served.py's small town (simulated, prepared, a seg localizer and
 the paper's navigator trained for a few dozen steps, exported), built once under --world-dir
 (about 5 minutes on 2 cores) and reused after; app/served.py registers it in a fresh embedded
 database (SQLite + local blobs in a temp dir) as an area with its active map and models.
+Its nets are tiny (a width-8 localizer on a 64 x 64 grid: a forward of ~2 ms), the floor that
+shows serving overhead most; --nets both (the default) also times the nets the product trains
+by default (ml.sim.served.default_nets: width 16, 128 x 128, on the same town, built once
+under --default-world-dir), what a driver's request costs with a real model.
 
 Figures, each over --requests timed calls after a warm-up:
 - latency: a real uvicorn on a real port in this process (app.server.serve_in_thread), a real
@@ -74,7 +79,7 @@ from app.served import ServedArea, register_served  # noqa: E402
 from app.server import free_port, serve_in_thread  # noqa: E402
 from ml.data.frames import FrameStore  # noqa: E402
 from ml.geo import bearing_deg_to_heading_rad  # noqa: E402
-from ml.sim.served import Served, served_world  # noqa: E402
+from ml.sim.served import Served, default_nets, served_world  # noqa: E402
 
 JPEG_QUALITY = 90
 SEND_FPS = 5.0  # the phone's localize rate (app/demo_loop.py)
@@ -86,6 +91,7 @@ BLOCKS = 4  # alternating HTTP / baseline blocks per figure
 RATIO_TARGET = 1.3
 UPLOAD_P99_TARGET = 2.0
 REDIS_URL = "redis://127.0.0.1:6379/14"
+NETS = ("tiny", "default", "both")
 
 
 # --------------------------------------------------------------------------- stats
@@ -699,6 +705,19 @@ def print_tables(console: Console, result: dict[str, Any]) -> None:
             ),
         )
     console.print(table)
+    if "default_nets" in result:
+        table = Table(title="the default nets: HTTP against the bare forward pass")
+        for col in ("route", "HTTP p50", "HTTP p99", "forward p50", "p50 ratio"):
+            table.add_column(col, justify="right" if col != "route" else "left")
+        for name, row in result["default_nets"]["latency"].items():
+            table.add_row(
+                name,
+                f"{row['http']['p50_ms']:.2f} ms",
+                f"{row['http']['p99_ms']:.2f} ms",
+                f"{row['forward']['p50_ms']:.2f} ms",
+                f"{row['p50_ratio']:.2f} (target <= {RATIO_TARGET})",
+            )
+        console.print(table)
     table = Table(title="CPU per request (this process: server + client), against the forward")
     for col in ("call", "process CPU", "server CPU", "client/caller CPU", "wall", "x forward"):
         table.add_column(col, justify="right" if col != "call" else "left")
@@ -752,7 +771,22 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--requests", type=int, default=200, help="timed requests per figure")
     p.add_argument("--device", default="cpu", help="cpu or cuda: where torch runs the nets")
     p.add_argument("--backend", default=None, help="the API's backend (default: settings)")
+    p.add_argument(
+        "--nets",
+        choices=NETS,
+        default="both",
+        help="tiny: the served world's small nets (every figure); default: the product's "
+        "default nets (every figure); both: every figure on tiny, then latency, CPU per "
+        "request and backends on the default nets (default_nets in the result)",
+    )
     p.add_argument("--world-dir", type=Path, default=REPO_ROOT / "var" / "bench" / "served")
+    p.add_argument(
+        "--default-world-dir",
+        type=Path,
+        default=REPO_ROOT / "var" / "bench" / "served_default",
+        help="the default nets' world: --world-dir's town, its nets trained with the product's "
+        "default configs (ml.sim.served.default_nets; built once, ~5 min CPU)",
+    )
     p.add_argument("--out", type=Path, default=REPO_ROOT / "bench" / "results" / "serve.json")
     p.add_argument("--upload-loop", nargs=3, metavar=("URL", "KEY", "DIR"), help=argparse.SUPPRESS)
     return p.parse_args()
@@ -790,8 +824,14 @@ def main() -> None:
         console.print(f"[{time.monotonic() - t_start:5.0f} s] {text}")
 
     say(f"[bold]bench/serve.py[/]: {n} per figure, machine {facts}")
-    served = served_world(args.world_dir)
-    say(f"served world in {args.world_dir}")
+    tiny = served_world(args.world_dir)
+    default = (
+        served_world(args.default_world_dir, default_nets(), reuse=tiny)
+        if args.nets != "tiny"
+        else None
+    )
+    served = default if args.nets == "default" and default is not None else tiny
+    say(f"served worlds: tiny {args.world_dir}, default nets {args.default_world_dir}")
     # Per-key rate limits (app/ratelimit.py) are a policy, not serving cost: set far above
     # what the bench sends, so the limiter runs (and is timed) but never refuses.
     os.environ.setdefault("NAVLOC_RATE_INFER_PER_S", "1000000")
@@ -811,6 +851,7 @@ def main() -> None:
             "requests_per_figure": n,
             "device": args.device,
             "backend": backend,
+            "nets": "default" if served is default else "tiny",
             "served": {
                 "world": served_world_facts(served),
                 "frames": len(frames.jpeg),
@@ -863,6 +904,9 @@ def main() -> None:
             result[f"latency_{other}"] = latency(
                 other_calls, other_base, n, say, routes=("localize", "navigate")
             )
+        if args.nets == "both" and default is not None:
+            say("the default nets: latency, CPU per request, backends")
+            result["default_nets"] = nets_pass(default, backend, n, say, args.device)
         say("throughput, 1 and 2 workers")
         sessions = redis_answers(REDIS_URL)
         if sessions:
@@ -887,6 +931,41 @@ def main() -> None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")
         say(f"wrote {args.out}")
+    finally:
+        shutil.rmtree(data_dir, ignore_errors=True)
+
+
+def nets_pass(
+    served: Served, backend: str, n: int, say: Callable[[str], None], device: str
+) -> dict[str, Any]:
+    """Latency, CPU per request and backends on another served world (the default nets),
+    in a fresh embedded database of its own, like the main run's."""
+    data_dir = Path(tempfile.mkdtemp(prefix="navloc-bench-serve-nets-"))
+    try:
+        world = setup(data_dir, served)
+        frames = load_frames(served)
+        out: dict[str, Any] = {
+            "served": {"world": served_world_facts(served), "frames": len(frames.jpeg)}
+        }
+        app = create_app(settings_for(world, backend))
+        with serve_in_thread(app) as base_url:
+            if device != "cpu":
+                on_device(app, device)
+            calls = Calls(world, frames, base_url)
+            for _ in range(10):
+                calls.localize()
+                calls.localize(session=True)
+            calls.find_pairs(want=6, budget=120)
+            base = Baselines(world, app.state.runtime, calls)
+            for _ in range(10):
+                calls.navigate()
+                base.localize()
+                base.navigate()
+            out["navigate_pairs"] = len(calls.pairs)
+            out["latency"] = latency(calls, base, n, say)
+            out["cpu_per_request"] = where_it_goes(calls, base, max(20, n // 4))
+            out["backends"] = backends(world, base, n, device)
+        return out
     finally:
         shutil.rmtree(data_dir, ignore_errors=True)
 
