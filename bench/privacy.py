@@ -13,15 +13,24 @@ Also measured, apart from the recall on real images (they are not real scenes):
   comma2k19 dashcam frame at 1280x720, where the real set has no small face (with the
   default config, and detecting at 1280 px instead of 640);
 - cost: CPU seconds per frame (process time, one thread) at 320x180 ... 1920x1080 with the
-  default config (detection capped at 640 px wide) and uncapped, on the same dashcam frame.
+  default config (detection capped at 640 px wide) and uncapped, on the same dashcam frame;
+- speedup (--compare-rev REV, default 54f1e6a: the window-by-window evaluator): ml/privacy.py
+  of that git revision loaded beside today's, both timed alternately on the same frames in
+  the same run (the machine is shared: only a ratio taken this way means anything), and
+  their boxes compared.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import cv2
@@ -236,11 +245,74 @@ def cost() -> dict[str, Any] | None:
     return {"cpu_s_per_frame": out, "frame": "comma2k19 preview.png resized"}
 
 
+def _module_at(rev: str, where: Path) -> ModuleType:
+    """ml/privacy.py as it was at git revision `rev`, importable beside today's."""
+    code = subprocess.run(
+        ["git", "show", f"{rev}:ml/privacy.py"],
+        cwd=REPO_ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    (where / "privacy_data").symlink_to(REPO_ROOT / "ml" / "privacy_data")
+    path = where / "privacy_at_rev.py"
+    path.write_text(code)
+    spec = importlib.util.spec_from_file_location("privacy_at_rev", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["privacy_at_rev"] = module  # numba's cache wants the module importable
+    spec.loader.exec_module(module)
+    return module
+
+
+def speedup(rev: str, repeats: int = 3) -> dict[str, Any] | None:
+    """CPU per frame of the evaluator at `rev` and today's, timed alternately (median of
+    `repeats`), at the default config, and whether their boxes agree."""
+    sizes = ((320, 180), (640, 360), (1280, 720))
+    frames = {f"{w}x{h}": _dashcam_frame((w, h)) for w, h in sizes}
+    if any(f is None for f in frames.values()):
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        old = _module_at(rev, Path(tmp))
+        config, old_config = PrivacyConfig(), old.PrivacyConfig()
+        warm = np.zeros((64, 64, 3), dtype=np.uint8)
+        detect(warm, config)
+        old.detect(warm, old_config)
+        rows: dict[str, Any] = {}
+        for size, frame in frames.items():
+            assert frame is not None
+            times: dict[str, list[float]] = {"before": [], "after": []}
+            for _ in range(repeats):
+                for key, run, cfg in (
+                    ("before", old.detect, old_config),
+                    ("after", detect, config),
+                ):
+                    began = time.process_time()
+                    boxes = run(frame, cfg)
+                    times[key].append(time.process_time() - began)
+                    if key == "before":
+                        before_boxes = [(b.kind, b.x0, b.y0, b.x1, b.y1) for b in boxes]
+                    else:
+                        after_boxes = [(b.kind, b.x0, b.y0, b.x1, b.y1) for b in boxes]
+            before, after = (sorted(v)[len(v) // 2] for v in (times["before"], times["after"]))
+            rows[size] = {
+                "cpu_s_before": round(before, 4),
+                "cpu_s_after": round(after, 4),
+                "ratio": round(before / after, 2),
+                "same_boxes": before_boxes == after_boxes,
+            }
+            print(f"speedup {size}: {rows[size]}")
+    return {"rev": rev, "frame": "comma2k19 preview.png resized", "default_config": rows}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", type=Path, default=RESULT)
+    parser.add_argument(
+        "--compare-rev", default="54f1e6a", help="git revision whose evaluator to time beside"
+    )
     args = parser.parse_args()
     config = PrivacyConfig()
     result: dict[str, Any] = {"config": config.to_json(), **real_set(config)}
@@ -248,6 +320,7 @@ def main() -> None:
     # The same with detection at 1280 px: what the smaller faces would cost (see "cost").
     result["composite_detect_1280px"] = composite(PrivacyConfig(max_width_px=1280))
     result["cost"] = cost()
+    result["speedup"] = speedup(args.compare_rev) if args.compare_rev else None
     result["note"] = (
         "faces/plates: how many labelled boxes the real set has; recall None when it has none. "
         "CPU seconds are process time on the machine that ran it (shared, loaded: compare "

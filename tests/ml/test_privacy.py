@@ -16,9 +16,11 @@ from matplotlib import cbook
 
 from ml.data.frames import FrameStore
 from ml.frames import FramesConfig, extract_frames
-from ml.privacy import Box, PrivacyConfig, blur_boxes, blur_private, detect
+from ml.privacy import Box, PrivacyConfig, blur_boxes, blur_private, detect, detect_multiscale
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "privacy"
+REPO = Path(__file__).resolve().parents[2]
+SHARED_DATA = REPO.parent / "shared" / "data"
 # Hand-labelled face of matplotlib's sample photo (x0, y0, x1, y1): brow to chin, ear to ear.
 HOPPER_FACE = (160, 150, 360, 330)
 
@@ -161,3 +163,48 @@ def test_stored_frames_are_blurred_when_privacy_is_on(tmp_path: Path) -> None:
     # Without privacy the config (and so the frames' key) is what it was before the option.
     assert "privacy" not in raw_config.to_json()
     assert "privacy" not in json.loads((tmp_path / "raw" / "meta.json").read_text())
+
+
+def _labelled_image(ref: str) -> npt.NDArray[np.uint8] | None:
+    """An image of labels.json by its reference; None when ../shared/data is not here."""
+    name, _, frame = ref.partition("#frame=")
+    if name.startswith("matplotlib:"):
+        return hopper() if name.endswith("grace_hopper.jpg") else None
+    path = SHARED_DATA / name.removeprefix("shared:") if name.startswith("shared:") else REPO / name
+    if not path.exists():
+        return None
+    if not frame:
+        return _rgb(path)
+    with av.open(str(path)) as container:
+        for i, decoded in enumerate(container.decode(video=0)):
+            if i == int(frame):
+                return np.asarray(decoded.to_ndarray(format="rgb24"), dtype=np.uint8)
+    raise AssertionError(f"{ref}: no frame {frame}")
+
+
+def test_boxes_are_those_of_the_window_by_window_evaluator_on_the_labelled_images() -> None:
+    """The row-wide evaluator finds what the former one (OpenCV's order, window by window)
+    found, to the pixel: the final boxes at 640 and 1280 px, and every cascade's groups
+    with min_neighbors=0, which change when any single raw window does."""
+    pinned = json.loads((DATA / "pinned_boxes.json").read_text())["images"]
+    configs = {"default": PrivacyConfig(), "detect_1280px": PrivacyConfig(max_width_px=1280)}
+    checked = 0
+    for ref, want in pinned.items():
+        image = _labelled_image(ref)
+        if image is None:
+            continue
+        for name, config in configs.items():
+            got = [[b.kind, b.x0, b.y0, b.x1, b.y1, b.neighbors] for b in detect(image, config)]
+            assert got == want["boxes"][name], (ref, name)
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        h, w = gray.shape
+        if w > 640:
+            gray = cv2.resize(gray, (640, round(h * 640 / w)), interpolation=cv2.INTER_AREA)
+        gray = np.asarray(cv2.equalizeHist(gray), dtype=np.uint8)
+        for cascade, min_w_px in (("frontal", 20), ("profile", 20), ("plate", 60)):
+            groups = detect_multiscale(cascade, gray, 1.2, min_w_px, 0)
+            got_groups = sorted([[int(v) for v in r] + [n] for r, n in groups])
+            assert got_groups == want["groups"][cascade], (ref, cascade)
+        checked += 1
+    # The two photos in the repository (and matplotlib's) are always there.
+    assert checked >= 3
