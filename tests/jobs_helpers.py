@@ -25,15 +25,17 @@ from app.harness import (  # noqa: F401  (re-exported for the tests)
     RedisServer,
     Worker,
     WorkerPool,
-    fast_settings,
     wait_for,
 )
+from app.harness import fast_settings as _fast_settings
 from app.harness import make_worker as _make_worker
 from app.main import create_app
 from app.server import free_port, serve_in_thread  # noqa: F401
-from tests.conftest import FleetKeys, new_fleet
+from tests.conftest import TEST_RATE_LIMITS, FleetKeys, new_fleet
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+# The tests' own processes send as fast as loopback allows: the raised limits of conftest.
+fast_settings = functools.partial(_fast_settings, **TEST_RATE_LIMITS)
 make_worker = functools.partial(
     _make_worker, job_modules=("tests.job_kinds",), import_root=REPO_ROOT
 )
