@@ -75,8 +75,8 @@ class PrivacyConfig:
     min_face_px: int = 20
     min_plate_w_px: int = 60
     # Frames wider than this are scaled down to it before detection. Cost grows with the
-    # pixels: ~2 s of (loaded) CPU per 848x480 frame uncapped, ~0.7 s at 640 px
-    # (bench/privacy.py); at 640 px a face needs >= 60 px in a 1920 px frame.
+    # pixels: ~0.23 s of (loaded) CPU per frame at 640 px, ~1.2 s per 1280x720 frame
+    # uncapped (bench/privacy.py); at 640 px a face needs >= 60 px in a 1920 px frame.
     max_width_px: int = 640
     faces: bool = True
     plates: bool = True
