@@ -315,6 +315,8 @@ def main() -> None:
     )
     args = parser.parse_args()
     config = PrivacyConfig()
+    # The compiled evaluator loaded (or compiled) before anything is timed.
+    detect(np.zeros((64, 64, 3), dtype=np.uint8), config)
     result: dict[str, Any] = {"config": config.to_json(), **real_set(config)}
     result["composite"] = composite(config)
     # The same with detection at 1280 px: what the smaller faces would cost (see "cost").
