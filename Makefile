@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench bench-serve bench-map-real load clean
+.PHONY: venv demo test test-fast fuzz lint format typecheck openapi migrate serve bench harden harden-all bench-serve bench-map-real load clean
 
 venv: $(STAMP)
 
@@ -69,6 +69,14 @@ bench-serve: venv
 # BENCH_ARGS=--quick for a smoke run. Reads ../shared/data/mapconstruction.
 bench-map-real: venv
 	$(BIN)/python bench/map_real.py $(BENCH_ARGS)
+
+# The hardening figures (bench/results/harden.json): the parts CI does not run on every push
+# (cut uploads, load, privacy); `make harden-all` measures every part.
+harden: venv
+	$(BIN)/python bench/harden.py
+
+harden-all: venv
+	$(BIN)/python bench/harden.py --parts all
 
 clean:
 	rm -rf var .pytest_cache .mypy_cache .ruff_cache
