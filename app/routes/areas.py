@@ -17,7 +17,7 @@ from app.runtime import (
     MapCache,
     collection_plan,
     route_from,
-    route_geojson,
+    route_read,
 )
 from app.schemas import (
     AcceptProposals,
@@ -25,7 +25,6 @@ from app.schemas import (
     AreaRead,
     CollectionPlanIn,
     CollectionPlanRead,
-    InstructionRead,
     JobRead,
     MapVersionRead,
     NodeRead,
@@ -285,19 +284,7 @@ def route(
             "reachable from there.",
             field="from",
         ) from exc
-    return RouteRead(
-        map_version=version.version,
-        destination=to,
-        length_m=found.length_m,
-        segments=[str(s) for s in found.segments],
-        instructions=[
-            InstructionRead(
-                node_id=i.node_id, maneuver=i.maneuver, angle_deg=i.angle_deg, dist_m=i.dist_m
-            )
-            for i in found.instructions
-        ],
-        geometry=route_geojson(loaded, found),
-    )
+    return route_read(loaded, version.version, to, found)
 
 
 @router.post(

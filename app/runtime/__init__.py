@@ -22,6 +22,7 @@ from app.runtime.maps import (
     refined_labels_name,
     route_from,
     route_geojson,
+    route_read,
 )
 
 __all__ = [
@@ -36,4 +37,5 @@ __all__ = [
     "refined_labels_name",
     "route_from",
     "route_geojson",
+    "route_read",
 ]

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import networkx as nx
 
+from app.schemas import InstructionRead, RouteRead
 from app.storage import Storage
 from ml.geo import LocalFrame, bearing_deg_to_heading_rad
 from ml.roadmap.graph import RoadId
@@ -85,6 +86,23 @@ def route_geojson(loaded: LoadedMap, route: Route) -> dict[str, object]:
     lat, lon = loaded.frame.to_wgs84(route.geometry_m[:, 0], route.geometry_m[:, 1])
     coords = [[round(float(a), 7), round(float(b), 7)] for a, b in zip(lon, lat, strict=True)]
     return {"type": "LineString", "coordinates": coords}
+
+
+def route_read(loaded: LoadedMap, map_version: int, destination: str, route: Route) -> RouteRead:
+    """A planned route as the API answers it (GET .../route and /v1/navigate alike)."""
+    return RouteRead(
+        map_version=map_version,
+        destination=destination,
+        length_m=route.length_m,
+        segments=[str(s) for s in route.segments],
+        instructions=[
+            InstructionRead(
+                node_id=i.node_id, maneuver=i.maneuver, angle_deg=i.angle_deg, dist_m=i.dist_m
+            )
+            for i in route.instructions
+        ],
+        geometry=route_geojson(loaded, route),
+    )
 
 
 @dataclass(frozen=True)

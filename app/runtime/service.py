@@ -29,15 +29,13 @@ from sqlalchemy.orm import Session, aliased
 from app import areas, registry
 from app.errors import Problem
 from app.models import Area, MapVersion, ModelState, ModelVersion
-from app.runtime.maps import MAP_DOCUMENT, LoadedMap, MapCache, route_geojson
+from app.runtime.maps import MAP_DOCUMENT, LoadedMap, MapCache, route_read
 from app.runtime.models import ModelCache, ModelRef
 from app.runtime.sessions import SessionStore
 from app.schemas import (
-    InstructionRead,
     LocalizationRead,
     NavigateRead,
     PositionRead,
-    RouteRead,
     ServingModelRead,
     TrajectoryPointRead,
 )
@@ -689,19 +687,7 @@ def guidance(
     guided = guide(nav, runtime, image, past_frames, located.pose, list(route.segments))
     return NavigateRead(
         localization=located.read,
-        route=RouteRead(
-            map_version=nav.active.version,
-            destination=destination,
-            length_m=route.length_m,
-            segments=[str(s) for s in route.segments],
-            instructions=[
-                InstructionRead(
-                    node_id=i.node_id, maneuver=i.maneuver, angle_deg=i.angle_deg, dist_m=i.dist_m
-                )
-                for i in route.instructions
-            ],
-            geometry=route_geojson(nav.active_map, route),
-        ),
+        route=route_read(nav.active_map, nav.active.version, destination, route),
         trajectory=[
             TrajectoryPointRead(
                 t_s=float(k + 1),
