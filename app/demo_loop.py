@@ -224,9 +224,8 @@ def drive_held_out(
         for t_s, jpeg in frames:
             data = {"area_id": area_id, "session": session, "t_s": str(t_s)}
             files = {"frame": ("frame.jpg", jpeg, "image/jpeg")}
-            started = time.perf_counter()
-            resp = client.post("/v1/localize", data=data, files=files)
-            log.latency_ms.append((time.perf_counter() - started) * 1e3)
+            resp, elapsed_ms = post_within_rate(client, "/v1/localize", data=data, files=files)
+            log.latency_ms.append(elapsed_ms)
             resp.raise_for_status()
             body = resp.json()
             log.t_s.append(t_s)
@@ -249,6 +248,23 @@ def drive_held_out(
     return log
 
 
+def post_within_rate(
+    client: httpx.Client, url: str, max_waits: int = 60, **kwargs: Any
+) -> tuple[httpx.Response, float]:
+    """POST as a polite phone app does: on 429 wait Retry-After and send again. The demo
+    sends a drive's frames faster than real time, so it meets the key's inference limit
+    (NAVLOC_RATE_INFER_PER_S) that a phone at its frame rate never would. -> the answer and
+    the latency of the request that got it (ms)."""
+    for _ in range(max_waits):
+        started = time.perf_counter()
+        resp = client.post(url, **kwargs)
+        elapsed_ms = (time.perf_counter() - started) * 1e3
+        if resp.status_code != 429:
+            return resp, elapsed_ms
+        time.sleep(float(resp.headers.get("Retry-After", "1")))
+    return resp, elapsed_ms
+
+
 def _nearest(frames: list[tuple[float, bytes]], t_s: float) -> bytes:
     return min(frames, key=lambda f: abs(f[0] - t_s))[1]
 
@@ -269,8 +285,8 @@ def _navigate(
     files = [("frame", ("frame.jpg", jpeg, "image/jpeg"))] + [
         ("past", (f"past{k}.jpg", p, "image/jpeg")) for k, p in enumerate(past)
     ]
-    resp = client.post(
-        "/v1/navigate", data={"area_id": area_id, "destination": destination}, files=files
+    resp, _ = post_within_rate(
+        client, "/v1/navigate", data={"area_id": area_id, "destination": destination}, files=files
     )
     if resp.status_code != 200:
         log.routes.append(f"t={t_s:.1f} s to {destination}: {resp.json().get('detail')}")
