@@ -140,7 +140,9 @@ def test_unreadable_message_files_do_not_stop_the_workers(
     [job_id] = jobs.enqueue(spec(fleet))
     assert jobs.wait_status(job_id, "succeeded", FINISH_S).attempts == 1
     assert [w.name for w in workers.workers if not w.alive()] == []
-    assert "dropped an unreadable message on queue cpu" in workers.logs()
+    # The whole logs: logs() keeps only their tails, and a long-lived pool logs a lot.
+    dropped = "dropped an unreadable message on queue cpu"
+    assert any(dropped in w.log_text() for w in workers.workers)
     assert artifact_files(blobs, [job_id]) == {job_id: ["output.txt"]}
 
 
