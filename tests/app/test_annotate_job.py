@@ -44,8 +44,8 @@ def _wait_annotated(http: httpx.Client, keys: FleetKeys, drive_id: str) -> dict[
         drive: dict[str, object] = http.get(f"/v1/drives/{drive_id}", headers=keys.headers()).json()
         return drive if drive["state"] in ("annotated", "failed") else None
 
-    # 600 s: the fleet blurs faces and plates by default, ~0.5-1 s of CPU per sampled frame
-    # (issue 19.6), on a 2-core machine shared with other tests.
+    # Generous: a 2-core machine shared with other tests (and a fleet that blurs faces and
+    # plates, ~0.1-0.25 s of CPU per sampled frame, when a test leaves it on).
     return wait_for(done, 600, 0.5, "the drive to be annotated")
 
 
@@ -54,6 +54,12 @@ def test_gopro_drive_is_annotated_by_a_worker(
 ) -> None:
     http, keys, settings = stack
     data_dir = settings.data_dir
+    # About annotation, not privacy (test_privacy_setting.py has a real worker blur a drive):
+    # blurring its 115 frames would cost minutes of CPU in each database's pass.
+    off = http.patch(
+        "/v1/fleet/settings", json={"blur_frames": False}, headers=keys.headers("admin")
+    )
+    assert off.status_code == 200, off.text
     drive = http.post(
         "/v1/drives",
         json=drive_body(camera=GOPRO_CAMERA, started_at="2019-05-06T18:15:07Z"),

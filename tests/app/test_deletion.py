@@ -357,6 +357,12 @@ def test_deleting_an_annotated_video_drive_removes_its_frames(
     stack: Stack, shared_data: Path, record_property: Record
 ) -> None:
     http, keys, settings = stack
+    # About deletion, not privacy (test_privacy_setting.py): blurring 115 GoPro frames would
+    # cost minutes of CPU in each database's pass.
+    off = http.patch(
+        "/v1/fleet/settings", json={"blur_frames": False}, headers=keys.headers("admin")
+    )
+    assert off.status_code == 200, off.text
     drive_id = http.post(
         "/v1/drives",
         json=drive_body(camera=GOPRO_CAMERA, started_at="2019-05-06T18:15:07Z"),
