@@ -322,6 +322,22 @@ def _ref(model: Any) -> Any:
 ROUTES = ("localize", "localize_session", "navigate")
 
 
+def warmed_up(world: Any, frames: Any, base_url: str, app: Any) -> tuple["Calls", "Baselines"]:
+    """HTTP calls and bare forward passes on one served app, each run 10 times first (model
+    loads, ONNX sessions, caches), and the (frame, destination) pairs navigate will use."""
+    calls = Calls(world, frames, base_url)
+    for _ in range(10):
+        calls.localize()
+        calls.localize(session=True)
+    calls.find_pairs(want=6, budget=120)
+    base = Baselines(world, app.state.runtime, calls)
+    for _ in range(10):
+        calls.navigate()
+        base.localize()
+        base.navigate()
+    return calls, base
+
+
 def latency(
     calls: Calls,
     base: Baselines,
@@ -863,16 +879,7 @@ def main() -> None:
         with serve_in_thread(app) as base_url:
             if args.device != "cpu":
                 on_device(app, args.device)
-            calls = Calls(world, frames, base_url)
-            for _ in range(10):
-                calls.localize()
-                calls.localize(session=True)
-            calls.find_pairs(want=6, budget=120)
-            base = Baselines(world, app.state.runtime, calls)
-            for _ in range(10):
-                calls.navigate()
-                base.localize()
-                base.navigate()
+            calls, base = warmed_up(world, frames, base_url, app)
             say(f"{len(calls.pairs)} guided (frame, destination) pairs; latency ({backend})")
             result["navigate_pairs"] = len(calls.pairs)
             result["latency"] = latency(calls, base, n, say)
@@ -951,16 +958,7 @@ def nets_pass(
         with serve_in_thread(app) as base_url:
             if device != "cpu":
                 on_device(app, device)
-            calls = Calls(world, frames, base_url)
-            for _ in range(10):
-                calls.localize()
-                calls.localize(session=True)
-            calls.find_pairs(want=6, budget=120)
-            base = Baselines(world, app.state.runtime, calls)
-            for _ in range(10):
-                calls.navigate()
-                base.localize()
-                base.navigate()
+            calls, base = warmed_up(world, frames, base_url, app)
             out["navigate_pairs"] = len(calls.pairs)
             out["latency"] = latency(calls, base, n, say)
             out["cpu_per_request"] = where_it_goes(calls, base, max(20, n // 4))
