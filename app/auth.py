@@ -1,12 +1,15 @@
 """API keys: random, shown once, stored hashed; each bound to one fleet and one role."""
 
+import collections
 import hashlib
 import hmac
 import secrets
+import threading
+import time
 from dataclasses import dataclass
 from datetime import timedelta
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select, update
 from sqlalchemy.orm import Session
 
 from app.errors import Problem
@@ -55,6 +58,18 @@ def create_key(session: Session, fleet: Fleet, role: Role, name: str = "") -> tu
     return key, plaintext
 
 
+# Built once with a bound prefix, and columns rather than an ORM object: every request runs
+# it, and building the statement and loading the entity cost more than the query itself.
+_KEY_BY_PREFIX = select(
+    ApiKey.id,
+    ApiKey.fleet_id,
+    ApiKey.role,
+    ApiKey.secret_sha256,
+    ApiKey.revoked_at,
+    ApiKey.last_used_at,
+).where(ApiKey.prefix == bindparam("prefix"))
+
+
 _UNAUTHORIZED = {"WWW-Authenticate": 'Bearer realm="navloc"'}
 
 
@@ -72,7 +87,7 @@ def authenticate(session: Session, token: str | None) -> Principal:
     parts = token.split("_", 2)
     key = None
     if len(parts) == 3 and parts[0] == KEY_PREFIX:
-        key = session.scalar(select(ApiKey).where(ApiKey.prefix == parts[1]))
+        key = session.execute(_KEY_BY_PREFIX, {"prefix": parts[1]}).first()
     if (
         key is None
         or key.revoked_at is not None
@@ -89,8 +104,54 @@ def authenticate(session: Session, token: str | None) -> Principal:
     now = utcnow()
     # Coarse on purpose: one write a minute per key, not one per PATCH.
     if key.last_used_at is None or now - key.last_used_at > timedelta(minutes=1):
-        key.last_used_at = now
+        session.execute(update(ApiKey).where(ApiKey.id == key.id).values(last_used_at=now))
     return Principal(key_id=key.id, fleet_id=key.fleet_id, role=Role(key.role))
+
+
+PRINCIPAL_TTL_S = 2.0
+MAX_CACHED_PRINCIPALS = 10_000
+
+
+class PrincipalCache:
+    """Keys authenticated in the last PRINCIPAL_TTL_S, so a phone sending 5 frames a second
+    costs one key lookup (and one thread hop) per TTL, not per frame.
+
+    Keyed by the token's SHA-256: a hit is the same secret that the database accepted. A
+    revocation through this process (DELETE /v1/keys/{id}) drops its entries at commit; one
+    through another API worker is refused here within PRINCIPAL_TTL_S. Only accepted keys are
+    kept: an unknown or revoked key goes to the database every time."""
+
+    def __init__(self, ttl_s: float = PRINCIPAL_TTL_S, size: int = MAX_CACHED_PRINCIPALS) -> None:
+        self.ttl_s, self.size = ttl_s, size
+        self._items: collections.OrderedDict[str, tuple[float, Principal]] = (
+            collections.OrderedDict()
+        )
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _digest(token: str) -> str:
+        return hashlib.sha256(token.encode()).hexdigest()
+
+    def get(self, token: str) -> Principal | None:
+        digest = self._digest(token)
+        with self._lock:
+            found = self._items.get(digest)
+            if found is None or found[0] < time.monotonic():
+                self._items.pop(digest, None)
+                return None
+            return found[1]
+
+    def put(self, token: str, principal: Principal) -> None:
+        with self._lock:
+            self._items[self._digest(token)] = (time.monotonic() + self.ttl_s, principal)
+            self._items.move_to_end(self._digest(token))
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+
+    def forget_key(self, key_id: str) -> None:
+        with self._lock:
+            for digest in [d for d, (_, p) in self._items.items() if p.key_id == key_id]:
+                del self._items[digest]
 
 
 def check_role(principal: Principal, allowed: frozenset[Role]) -> None:

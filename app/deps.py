@@ -1,12 +1,13 @@
 """Request dependencies as Annotated aliases: session, storage, settings and the caller."""
 
 from collections.abc import Iterator
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
 
-from app.auth import Principal, authenticate, check_role
+from app.auth import Principal, PrincipalCache, authenticate, check_role
 from app.config import Settings
 from app.db import session_scope
 from app.jobs import JobQueue
@@ -75,17 +76,35 @@ class RequireRole:
     def __init__(self, *roles: Role) -> None:
         self.roles = frozenset({*roles, Role.admin})
 
-    def __call__(
+    async def __call__(
         self,
+        request: Request,
         factory: SessionFactoryDep,
         authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
         x_api_key: Annotated[str | None, Header(include_in_schema=False)] = None,
     ) -> Principal:
-        # Its own short transaction: a long streaming PATCH must not hold the key row's write.
-        with session_scope(factory) as session:
-            principal = authenticate(session, _bearer(authorization, x_api_key))
+        # `async def`: a key seen in the last seconds is answered from the app's
+        # PrincipalCache, on the event loop; only a lookup goes to the thread pool.
+        token = _bearer(authorization, x_api_key)
+        cache = principals_of(request.app)
+        principal = cache.get(token) if token else None
+        if principal is None:
+            principal = await run_in_threadpool(_authenticate, factory, token)
+            if token:
+                cache.put(token, principal)
         check_role(principal, self.roles)
         return principal
+
+
+def _authenticate(factory: sessionmaker[Session], token: str | None) -> Principal:
+    # Its own short transaction: a long streaming PATCH must not hold the key row's write.
+    with session_scope(factory) as session:
+        return authenticate(session, token)
+
+
+def principals_of(app: Any) -> PrincipalCache:
+    cache: PrincipalCache = app.state.principals
+    return cache
 
 
 DeviceAuth = Annotated[Principal, Depends(RequireRole(Role.device))]

@@ -16,6 +16,7 @@ from fastapi.routing import APIRoute
 from starlette.routing import BaseRoute
 
 from app.access import install_problem_openapi
+from app.auth import PrincipalCache
 from app.config import Settings
 from app.db import make_engine, make_sessionmaker
 from app.errors import install_problem_handlers
@@ -128,6 +129,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=_lifespan,
     )
     app.state.settings = settings
+    app.state.principals = PrincipalCache()
     install_problem_handlers(app)
     app.add_middleware(ControlCharacterGuard)  # inside Tus: its 404s carry Tus-Resumable too
     app.add_middleware(TusHeadersMiddleware)

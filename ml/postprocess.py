@@ -412,12 +412,19 @@ def project_onto_map(
     if idx.size:
         pts = estimates.xy_m[idx]
         hv = estimates.heading_valid[idx]
-        free = projector.project(pts)
-        proj_h = projector.project(pts, np.where(hv, estimates.heading_rad[idx], 0.0))
-        # A heading that finds no segment within its limit is not trusted to veto the map.
-        use_h = hv & proj_h.valid
-        seg = np.where(use_h, proj_h.segment, free.segment)
-        arc = np.where(use_h, proj_h.arc_m, free.arc_m)
+        seg = np.full(idx.size, -1, dtype=np.int64)
+        arc = np.full(idx.size, np.nan)
+        with_h = np.flatnonzero(hv)
+        if with_h.size:
+            proj_h = projector.project(pts[with_h], estimates.heading_rad[idx[with_h]])
+            seg[with_h], arc[with_h] = proj_h.segment, proj_h.arc_m
+        # A heading that finds no segment within its limit is not trusted to veto the map:
+        # those, and the estimates without a heading, take the closest segment of all. Only
+        # they are projected again (one projector call per frame in a live request, not two).
+        free_rows = np.flatnonzero(seg < 0)
+        if free_rows.size:
+            free = projector.project(pts[free_rows])
+            seg[free_rows], arc[free_rows] = free.segment, free.arc_m
         ok = seg >= 0
         for j in np.flatnonzero(ok):
             s = road_map.segments[projector.seg_ids[int(seg[j])]]

@@ -1,11 +1,12 @@
 """/v1/keys: fleet admins create, list and revoke their fleet's API keys."""
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from sqlalchemy import select
 
 from app.audit import record
 from app.auth import create_key
-from app.deps import AdminAuth, AnyAuth, SessionDep
+from app.db import on_commit
+from app.deps import AdminAuth, AnyAuth, SessionDep, principals_of
 from app.errors import Problem, problems
 from app.models import ApiKey, Fleet, utcnow
 from app.schemas import KeyCreate, KeyCreated, KeyRead, Me
@@ -42,7 +43,9 @@ def list_api_keys(principal: AdminAuth, session: SessionDep) -> list[KeyRead]:
 @router.delete(
     "/keys/{key_id}", status_code=204, summary="Revoke an API key", responses=problems(409)
 )
-def revoke_api_key(key_id: str, principal: AdminAuth, session: SessionDep) -> Response:
+def revoke_api_key(
+    request: Request, key_id: str, principal: AdminAuth, session: SessionDep
+) -> Response:
     key = session.scalar(
         select(ApiKey).where(ApiKey.id == key_id, ApiKey.fleet_id == principal.fleet_id)
     )
@@ -65,4 +68,7 @@ def revoke_api_key(key_id: str, principal: AdminAuth, session: SessionDep) -> Re
     if key.revoked_at is None:  # revoking twice is a no-op, and so not a second entry
         key.revoked_at = utcnow()
         record(session, principal, "key.revoke", "key", key.id, {"role": key.role})
+        # Once committed, this worker refuses it at once (other workers: app.auth's TTL).
+        revoked, cache = key.id, principals_of(request.app)
+        on_commit(session, lambda: cache.forget_key(revoked))
     return Response(status_code=204)

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import numpy.typing as npt
 from PIL import Image, UnidentifiedImageError
-from sqlalchemy import and_, select
+from sqlalchemy import and_, bindparam, select
 from sqlalchemy.orm import Session, aliased
 
 from app import areas, registry
@@ -231,8 +231,22 @@ class _Rows:
     learned: MapVersion | None  # the map version the model learned, when recorded
 
 
-# Module-level alias: one statement shape, so SQLAlchemy's compiled cache serves every call.
+# Built once, with bound parameters: building this select per request cost ~0.2 ms of CPU
+# (more than executing it), a quarter of a tiny net's forward pass.
 _ACTIVE_MAP = aliased(MapVersion, name="active_map")
+_SERVING_IDS = (
+    select(Area.id, _ACTIVE_MAP.id, ModelVersion.id)
+    .outerjoin(_ACTIVE_MAP, and_(_ACTIVE_MAP.area_id == Area.id, _ACTIVE_MAP.active.is_(True)))
+    .outerjoin(
+        ModelVersion,
+        and_(
+            ModelVersion.area_id == Area.id,
+            ModelVersion.kind == bindparam("kind"),
+            ModelVersion.state == ModelState.active.value,
+        ),
+    )
+    .where(Area.id == bindparam("area_id"), Area.fleet_id == bindparam("fleet_id"))
+)
 
 
 def _serving_ids(
@@ -240,19 +254,8 @@ def _serving_ids(
 ) -> tuple[str, str | None, str | None] | None:
     """(area id, active map version id, active `kind` model id) in one indexed query of ids
     only, or None for no such area in the fleet."""
-    row = session.execute(
-        select(Area.id, _ACTIVE_MAP.id, ModelVersion.id)
-        .outerjoin(_ACTIVE_MAP, and_(_ACTIVE_MAP.area_id == Area.id, _ACTIVE_MAP.active.is_(True)))
-        .outerjoin(
-            ModelVersion,
-            and_(
-                ModelVersion.area_id == Area.id,
-                ModelVersion.kind == kind,
-                ModelVersion.state == ModelState.active.value,
-            ),
-        )
-        .where(Area.id == area_id, Area.fleet_id == fleet_id)
-    ).first()
+    params = {"kind": kind, "area_id": area_id, "fleet_id": fleet_id}
+    row = session.execute(_SERVING_IDS, params).first()
     return None if row is None else (row[0], row[1], row[2])
 
 
