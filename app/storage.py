@@ -4,6 +4,7 @@ import hashlib
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO, Protocol
 from urllib.parse import urlparse
@@ -55,24 +56,42 @@ class LocalStorage:
 
     def put_file(self, key: str, src: Path) -> None:
         dest = self._path(key)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
-        try:
-            # Same filesystem: a hard link costs nothing; otherwise copy, then rename atomically.
-            os.link(src, tmp)
-        except OSError:
-            shutil.copyfile(src, tmp)
-        os.replace(tmp, dest)
+
+        def write() -> None:
+            tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
+            try:
+                # Same filesystem: a hard link costs nothing; otherwise copy, then rename.
+                os.link(src, tmp)
+            except OSError:
+                shutil.copyfile(src, tmp)
+            os.replace(tmp, dest)
+
+        self._write_into_folder(dest, write)
 
     def put_bytes(self, key: str, data: bytes) -> None:
         dest = self._path(key)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.")
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, dest)
+
+        def write() -> None:
+            fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.")
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, dest)
+
+        self._write_into_folder(dest, write)
+
+    def _write_into_folder(self, dest: Path, write: Callable[[], None]) -> None:
+        # delete() removes the folders it leaves empty, so one may vanish between this mkdir
+        # and the write (another blob in the same fan-out folder): make it again and retry.
+        for attempt in range(3):
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                write()
+                return
+            except FileNotFoundError:
+                if attempt == 2 or dest.parent.is_dir():
+                    raise  # not the folder: the source file itself is missing
 
     def get_bytes(self, key: str) -> bytes:
         return self._path(key).read_bytes()
@@ -84,7 +103,17 @@ class LocalStorage:
         return self._path(key).is_file()
 
     def delete(self, key: str) -> None:
-        self._path(key).unlink(missing_ok=True)
+        path = self._path(key)
+        path.unlink(missing_ok=True)
+        # The folders it leaves empty go too, up to the root: deleting a fleet's drives must
+        # not leave a tree of empty folders behind (named after its drives and jobs).
+        for folder in path.parents:
+            if folder == self.root or not folder.is_relative_to(self.root):
+                break
+            try:
+                folder.rmdir()
+            except OSError:  # not empty, or already gone
+                break
 
 
 def make_storage(

@@ -253,6 +253,8 @@ def test_deleting_a_devices_drives_leaves_nothing_of_them(
     assert _leftovers(after, removable, mentions, record_property) == []
     assert after == before - removable
     assert not [k for k in after for d in gone if d in k]
+    folders = [p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_dir()]
+    assert not [f for f in folders if not any(root.joinpath(f).iterdir())]  # no empty folder
     assert not parts[0].exists() and not parts[1].exists()
     assert not cached[next(iter(sorted(doomed)))].exists()
     assert cached[next(iter(sorted(survivors)))].exists()
@@ -390,7 +392,7 @@ def test_deleting_an_annotated_video_drive_removes_its_frames(
     assert _leftovers(after, set(doomed), mentions, record_property) == []
     assert after == before - set(doomed)
     assert not [k for k in after if job_id in k]
-    assert not (root / "jobs" / job_id).exists() or not _listing(root / "jobs" / job_id)
+    assert not (root / "jobs" / job_id).exists()  # not even its empty folders stay
     [entry] = http.get(
         "/v1/audit", params={"target_id": drive_id}, headers=keys.headers("admin")
     ).json()["items"]

@@ -7,10 +7,11 @@ is False and delete() is a no-op; a key that escapes the store raises ValueError
 
 import hashlib
 import random
+import tempfile
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import boto3
 import httpx
@@ -257,3 +258,46 @@ def test_app_stores_uploads_in_s3(
     assert key in [o["Key"] for o in listed.get("Contents", [])]
     assert s3.client.get_object(Bucket=bucket, Key=key)["Body"].read() == GOOD_GPX
     assert not list((tmp_path / "var").glob("blobs/**/*")), "no blob may land on local disk"
+
+
+def test_local_delete_removes_the_folders_it_empties(tmp_path: Path) -> None:
+    store = LocalStorage(tmp_path / "blobs")
+    store.put_bytes("drives/d1/frames/0001.jpg", b"a")
+    store.put_bytes("drives/d1/report.json", b"b")
+    store.put_bytes("drives/d2/report.json", b"c")
+    store.delete("drives/d1/frames/0001.jpg")
+    assert not (store.root / "drives/d1/frames").exists()
+    assert (store.root / "drives/d1/report.json").is_file()  # d1 still holds a file
+    store.delete("drives/d1/report.json")
+    assert not (store.root / "drives/d1").exists()
+    assert (store.root / "drives/d2/report.json").is_file()
+    store.delete("drives/d2/report.json")
+    assert store.root.is_dir() and not any(store.root.iterdir())  # the root itself stays
+    store.delete("drives/d2/report.json")  # deleting again is still a no-op
+
+
+def test_local_write_survives_its_folder_being_pruned_midway(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Another drive's delete empties and removes the fan-out folder between the writer's
+    # mkdir and its temp file: the write makes the folder again instead of failing.
+    store = LocalStorage(tmp_path / "blobs")
+    real_mkstemp = tempfile.mkstemp
+    pruned: list[str] = []
+
+    def mkstemp_after_a_prune(*args: Any, **kwargs: Any) -> tuple[int, str]:
+        folder = Path(kwargs["dir"])
+        if not pruned:
+            folder.rmdir()
+            pruned.append(str(folder))
+        return real_mkstemp(*args, **kwargs)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp_after_a_prune)
+    store.put_bytes("sha256/ab/cd/abcd", b"payload")
+    assert pruned and store.get_bytes("sha256/ab/cd/abcd") == b"payload"
+
+
+def test_local_put_file_of_a_missing_source_still_raises(tmp_path: Path) -> None:
+    store = LocalStorage(tmp_path / "blobs")
+    with pytest.raises(FileNotFoundError):
+        store.put_file("a/b", tmp_path / "no-such-file")
