@@ -54,8 +54,9 @@ def api_and_worker(
         serve_in_thread(create_app(settings)) as url,
         httpx.Client(base_url=url, timeout=60) as http,
     ):
-        worker.start().wait_ready()
-        try:
+        worker.start()
+        try:  # stopped also when it never gets ready: a slow start must not leak a worker
+            worker.wait_ready()
             yield http, keys, settings
         finally:
             worker.stop()

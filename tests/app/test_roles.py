@@ -379,8 +379,9 @@ def world(
         assert area.status_code == 201, area.text
         area_id = area.json()["id"]
         drive_ids = upload_drives(http, own, settings)
-        worker.start().wait_ready()
-        try:
+        worker.start()
+        try:  # stopped also when it never gets ready: a slow start must not leak a worker
+            worker.wait_ready()
             job = _build_map(http, own, area_id)
         finally:
             # From here on no job runs, so the jobs the calls queue stay queued.
