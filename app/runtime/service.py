@@ -9,7 +9,6 @@ read from the header before any pixel is decoded), the session's history and its
 (imported lazily: no torch in the routes).
 """
 
-import base64
 import collections
 import hashlib
 import io
@@ -323,8 +322,8 @@ def model_ref(model: ModelVersion) -> ModelRef:
 class Located:
     read: LocalizationRead
     pose: tuple[float, float, float] | None  # x_m, y_m, heading_rad on the active map
-    # The session's kept gray frames before this one, as stored (base64 of raw uint8): only
-    # /v1/navigate reads pixels, of 3 of them (decode_gray).
+    # The session's kept gray frames before this one: (t_s, the frame's key in the session
+    # store). Only /v1/navigate reads pixels, of 3 of them (past_from_session).
     gray: list[tuple[float, str]]
 
 
@@ -341,14 +340,18 @@ def _observations(state: dict[str, Any], t_s: float) -> "list[Observation]":
 
 
 def _gray_frames(state: dict[str, Any], t_s: float) -> list[tuple[float, str]]:
-    """The kept gray frames still within GRAY_KEEP_S before t_s, left encoded: decoding and
-    re-encoding all ~13 of them on every frame cost ~1.5 ms of a session's localize."""
-    return [(float(t), b64) for t, b64 in state.get("gray", []) if t_s - GRAY_KEEP_S <= t < t_s]
+    """(time, key) of the session's gray frames still within GRAY_KEEP_S before t_s."""
+    return [(float(t), key) for t, key in state.get("gray", []) if t_s - GRAY_KEEP_S <= t < t_s]
 
 
-def decode_gray(b64: str) -> U8Array:
+def gray_frame_key(session_key: str, t_s: float) -> str:
+    # The same time again is the same frame sent again: its key, and so its entry, too.
+    return f"{session_key}:gray:{t_s!r}"
+
+
+def decode_gray(data: bytes) -> U8Array:
     h, w = GRAY_HW_PX
-    return np.frombuffer(base64.b64decode(b64), dtype=np.uint8).reshape(h, w)
+    return np.frombuffer(data, dtype=np.uint8).reshape(h, w)
 
 
 def smoothing_of(requested: str | None, model: "LoadedLocalizer") -> Smoothing:
@@ -467,7 +470,8 @@ def localize(
             else None
         )
     if session_key:
-        this_gray = base64.b64encode(infer.to_gray(image, GRAY_HW_PX).tobytes()).decode()
+        this_gray = gray_frame_key(session_key, t)
+        runtime.sessions.put_frame(this_gray, infer.to_gray(image, GRAY_HW_PX).tobytes())
         new_state: dict[str, Any] = {
             "obs": [o.__dict__ for o in history],
             "gray": [[gt, g] for gt, g in [*gray, (t, this_gray)]],
@@ -548,19 +552,25 @@ def past_offsets_s(serving_: Serving, runtime: Runtime) -> tuple[float, ...]:
 
 
 def past_from_session(
-    gray: list[tuple[float, str]], t_s: float, offsets_s: tuple[float, ...]
+    sessions: SessionStore,
+    gray: list[tuple[float, str]],
+    t_s: float,
+    offsets_s: tuple[float, ...],
 ) -> list[U8Array] | None:
     """The kept gray frames nearest t - offset for each of the navigator's past offsets
-    (in that order), or None when one is missing."""
-    out = []
+    (in that order), or None when one is missing (never kept, or expired)."""
+    keys = []
     for offset in offsets_s:
         if not gray:
             return None
-        t, frame = min(gray, key=lambda g: abs(g[0] - (t_s - offset)))
+        t, key = min(gray, key=lambda g: abs(g[0] - (t_s - offset)))
         if abs(t - (t_s - offset)) > PAST_TOLERANCE_S:
             return None
-        out.append(decode_gray(frame))
-    return out
+        keys.append(key)
+    frames = sessions.get_frames(keys)
+    if any(f is None or len(f) != GRAY_HW_PX[0] * GRAY_HW_PX[1] for f in frames):
+        return None
+    return [decode_gray(f) for f in frames if f is not None]
 
 
 @dataclass(frozen=True)
@@ -675,7 +685,9 @@ def guidance(
             extra={"localization": located.read.model_dump(mode="json")},
         )
     offsets = past_offsets_s(nav, runtime)
-    past_frames = past_given or past_from_session(located.gray, located.read.t_s, offsets)
+    past_frames = past_given or past_from_session(
+        runtime.sessions, located.gray, located.read.t_s, offsets
+    )
     if not past_frames:
         back = ", ".join(f"{o:g}" for o in offsets)
         raise Problem(

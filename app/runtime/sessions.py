@@ -1,10 +1,13 @@
 """A driver session's recent frames, shared by every API worker (issue 17).
 
 What a session remembers is small and JSON: the last seconds of per-frame localizations
-(Ours3 smooths over them: ml.infer.smooth_history) and the last ~2.5 s of gray frames the
-navigator needs as motion input (base64 of raw uint8, ~5 KB each). It lives in Redis when
-`cache_url` is set, so two workers behind a load balancer give the same answers; otherwise in
-this process (the embedded default runs one worker). Entries expire after SESSION_TTL_S.
+(Ours3 smooths over them: ml.infer.smooth_history), Ours4's particles, and the times and keys
+of the last ~2.5 s of gray frames the navigator needs as motion input. The frames themselves
+(raw uint8, ~5 KB each) are kept apart, one entry each, written once: rewriting all ~13 of
+them inside the state on every frame was 80 % of its bytes, read and written per frame. It
+all lives in Redis when `cache_url` is set, so two workers behind a load balancer give the
+same answers; otherwise in this process (the embedded default runs one worker). Entries
+expire after SESSION_TTL_S.
 
 A phone sends one frame at a time per session, so a read-modify-write per request is enough;
 two frames of one session racing would lose one frame's entry, never corrupt the session.
@@ -18,11 +21,14 @@ from typing import Any, Protocol
 
 SESSION_TTL_S = 600
 MAX_SESSIONS_IN_PROCESS = 10_000
+FRAMES_PER_SESSION = 32  # in-process bound: a 5 frames/s phone keeps ~13 of them
 
 
 class SessionStore(Protocol):
     def get(self, key: str) -> dict[str, Any] | None: ...
     def put(self, key: str, value: dict[str, Any]) -> None: ...
+    def put_frame(self, key: str, data: bytes) -> None: ...
+    def get_frames(self, keys: list[str]) -> list[bytes | None]: ...
 
 
 class MemorySessions:
@@ -31,6 +37,7 @@ class MemorySessions:
     def __init__(self, ttl_s: float = SESSION_TTL_S, size: int = MAX_SESSIONS_IN_PROCESS) -> None:
         self.ttl_s, self.size = ttl_s, size
         self._data: OrderedDict[str, tuple[float, str]] = OrderedDict()
+        self._frames: OrderedDict[str, tuple[float, bytes]] = OrderedDict()
         self._lock = threading.Lock()
 
     def get(self, key: str) -> dict[str, Any] | None:
@@ -52,6 +59,19 @@ class MemorySessions:
             while len(self._data) > self.size:
                 self._data.popitem(last=False)
 
+    def put_frame(self, key: str, data: bytes) -> None:
+        with self._lock:
+            self._frames[key] = (time.monotonic() + self.ttl_s, data)
+            self._frames.move_to_end(key)
+            while len(self._frames) > self.size * FRAMES_PER_SESSION:
+                self._frames.popitem(last=False)
+
+    def get_frames(self, keys: list[str]) -> list[bytes | None]:
+        now = time.monotonic()
+        with self._lock:
+            found = [self._frames.get(k) for k in keys]
+        return [f[1] if f is not None and f[0] >= now else None for f in found]
+
 
 class RedisSessions:
     def __init__(self, url: str, ttl_s: int = SESSION_TTL_S) -> None:
@@ -69,6 +89,17 @@ class RedisSessions:
 
     def put(self, key: str, value: dict[str, Any]) -> None:
         self.client.set(key, json.dumps(value), ex=self.ttl_s)
+
+    def put_frame(self, key: str, data: bytes) -> None:
+        self.client.set(key, data, ex=self.ttl_s)
+
+    def get_frames(self, keys: list[str]) -> list[bytes | None]:
+        if not keys:
+            return []
+        # A client made without decode_responses answers bytes (and None for a missing key).
+        return [
+            v if isinstance(v, bytes) or v is None else v.encode() for v in self.client.mget(keys)
+        ]
 
 
 def session_store(cache_url: str) -> SessionStore:
