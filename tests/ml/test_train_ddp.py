@@ -4,15 +4,14 @@ import dataclasses
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 from ml.train import TrainConfig, make_model, make_task, train
+from tests.ml.train_runner import run_train
 
-REPO = Path(__file__).resolve().parents[2]
 # A guard against a hung rendezvous, not a timing assertion.
 RUN_TIMEOUT_S = 120
 
@@ -26,20 +25,7 @@ def _config(**overrides: object) -> TrainConfig:
 
 def _run(config: TrainConfig, out: Path, nproc: int | None) -> subprocess.CompletedProcess[str]:
     """`python -m ml.train`, or under torchrun with `nproc` processes when given."""
-    config_path = out.parent / f"{out.name}.config.json"
-    config_path.write_text(json.dumps(config.to_json()))
-    launcher = [sys.executable, "-m", "ml.train"]
-    if nproc is not None:
-        launcher = [
-            *(sys.executable, "-m", "torch.distributed.run", "--standalone"),
-            *(f"--nproc_per_node={nproc}", "-m", "ml.train"),
-        ]
-    cmd = [*launcher, "--config", str(config_path), "--out", str(out), "--dump-rank-weights"]
-    proc = subprocess.run(
-        cmd, cwd=REPO, capture_output=True, text=True, timeout=RUN_TIMEOUT_S, check=False
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    return proc
+    return run_train(config, out, nproc, RUN_TIMEOUT_S)
 
 
 def _load(path: Path) -> State:

@@ -7,10 +7,7 @@ two nets that the train.localizer and train.navigator jobs run, with their own d
 
 from __future__ import annotations
 
-import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -18,15 +15,15 @@ import torch
 
 from ml.train import CHECKPOINT, TrainConfig, make_model, make_task
 from tests.ml.nets.localizer_setup import TINY_SIZES
+from tests.ml.train_runner import run_train
 
-REPO = Path(__file__).resolve().parents[3]
 pytestmark = pytest.mark.slow  # the tiny world is simulated and prepared first (minutes)
 RUN_TIMEOUT_S = 600  # a guard against a hung rendezvous, not a timing assertion
 STEPS = 3
 
 
 def _config(task: str, manifest: Path, steps: int = STEPS) -> TrainConfig:
-    options: dict[str, object] = {"manifest": str(manifest)}
+    options: dict[str, str | int | float | bool] = {"manifest": str(manifest)}
     if task == "localizer":
         options |= {"method": "ours2", **TINY_SIZES}
     else:
@@ -37,26 +34,7 @@ def _config(task: str, manifest: Path, steps: int = STEPS) -> TrainConfig:
 
 
 def _run(config: TrainConfig, out: Path, nproc: int | None) -> subprocess.CompletedProcess[str]:
-    config_path = out.parent / f"{out.name}.config.json"
-    config_path.write_text(json.dumps(config.to_json()))
-    launcher = [sys.executable, "-m", "ml.train"]
-    if nproc is not None:
-        launcher = [
-            *(sys.executable, "-m", "torch.distributed.run", "--standalone"),
-            *(f"--nproc_per_node={nproc}", "-m", "ml.train"),
-        ]
-    cmd = [*launcher, "--config", str(config_path), "--out", str(out), "--dump-rank-weights"]
-    proc = subprocess.run(
-        cmd,
-        cwd=REPO,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-        capture_output=True,
-        text=True,
-        timeout=RUN_TIMEOUT_S,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    return proc
+    return run_train(config, out, nproc, RUN_TIMEOUT_S)
 
 
 def _load(path: Path) -> dict[str, torch.Tensor]:
