@@ -142,9 +142,10 @@ class PrincipalCache:
             return found[1]
 
     def put(self, token: str, principal: Principal) -> None:
+        digest = self._digest(token)
         with self._lock:
-            self._items[self._digest(token)] = (time.monotonic() + self.ttl_s, principal)
-            self._items.move_to_end(self._digest(token))
+            self._items[digest] = (time.monotonic() + self.ttl_s, principal)
+            self._items.move_to_end(digest)
             while len(self._items) > self.size:
                 self._items.popitem(last=False)
 

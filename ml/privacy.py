@@ -404,8 +404,27 @@ def _two_node_tree(
     """totals[j] += the leaf a two-node tree gives window at[j] (root, then node root + 1
     on one side): both nodes computed for every window, then selected without branches."""
     _list_values(table, row, at, n, root, node_offsets, node_weights, v0)
+    _list_values(table, row, at, n, root + 1, node_offsets, node_weights, v1)
+    _add_two_node_leaves(
+        root, node_thresholds, node_successors, leaf_values, dev, v0, v1, n, totals
+    )
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _add_two_node_leaves(
+    root: int,
+    node_thresholds: F64Array,
+    node_successors: I64Array,
+    leaf_values: F64Array,
+    scale: F64Array,
+    v0: F64Array,
+    v1: F64Array,
+    n: np.uint64,
+    totals: F64Array,
+) -> None:  # pragma: no cover - compiled; its callers are tested
+    """totals[j] += the leaf of a two-node tree (root, then node root + 1 on one side) for
+    window j < n, its nodes' feature values v0[j], v1[j] and its normalization scale[j]."""
     inner = root + 1
-    _list_values(table, row, at, n, inner, node_offsets, node_weights, v1)
     left, right = node_successors[root, 0], node_successors[root, 1]
     thr0, thr1 = node_thresholds[root], node_thresholds[inner]
     in_l = leaf_values[-node_successors[inner, 0] - 1]
@@ -413,13 +432,13 @@ def _two_node_tree(
     if left == inner:
         leaf_r = leaf_values[-right - 1]
         for j in range(n):
-            deep = in_l if v1[j] < thr1 * dev[j] else in_r
-            totals[j] += deep if v0[j] < thr0 * dev[j] else leaf_r
+            deep = in_l if v1[j] < thr1 * scale[j] else in_r
+            totals[j] += deep if v0[j] < thr0 * scale[j] else leaf_r
     else:
         leaf_l = leaf_values[-left - 1]
         for j in range(n):
-            deep = in_l if v1[j] < thr1 * dev[j] else in_r
-            totals[j] += leaf_l if v0[j] < thr0 * dev[j] else deep
+            deep = in_l if v1[j] < thr1 * scale[j] else in_r
+            totals[j] += leaf_l if v0[j] < thr0 * scale[j] else deep
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -538,21 +557,18 @@ def _cascade_windows(
                     for i in range(n_x):
                         totals[i] += leaf_l if v0[i] < thr0 * norms[i] else leaf_r
                     continue
-                inner = root + 1
-                _row_values(table, row, n_x, inner, node_offsets, node_weights, v1)
-                thr1 = node_thresholds[inner]
-                in_l = leaf_values[-node_successors[inner, 0] - 1]
-                in_r = leaf_values[-node_successors[inner, 1] - 1]
-                if left == inner:
-                    leaf_r = leaf_values[-right - 1]
-                    for i in range(n_x):
-                        deep = in_l if v1[i] < thr1 * norms[i] else in_r
-                        totals[i] += deep if v0[i] < thr0 * norms[i] else leaf_r
-                else:
-                    leaf_l = leaf_values[-left - 1]
-                    for i in range(n_x):
-                        deep = in_l if v1[i] < thr1 * norms[i] else in_r
-                        totals[i] += leaf_l if v0[i] < thr0 * norms[i] else deep
+                _row_values(table, row, n_x, root + 1, node_offsets, node_weights, v1)
+                _add_two_node_leaves(
+                    root,
+                    node_thresholds,
+                    node_successors,
+                    leaf_values,
+                    norms,
+                    v0,
+                    v1,
+                    np.uint64(n_x),
+                    totals,
+                )
             n_alive = np.uint64(0)
             if st == 0:
                 # OpenCV's walk along the row: a window rejected by the first stage makes
