@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import resource
 import shutil
@@ -28,6 +29,7 @@ from ml.gps.base import GpsError
 from ml.track import Track, TrackCsvError, read_track_csv, write_track_csv
 
 _STDERR_TAIL_CHARS = 400
+_log = logging.getLogger(__name__)
 # Below the server's CPU priority, like ml.video's probe: its requests get the CPU first.
 CHILD_NICE = ["nice", "-n", "10"] if shutil.which("nice") else []
 GPMF = "gpmf"  # the source_format of a GoPro video's own GPS
@@ -119,6 +121,9 @@ def _raise_for_reply(completed: subprocess.CompletedProcess[bytes]) -> int:
         reply = json.loads(lines[-1])
     except (IndexError, ValueError):
         reply = None
+    if isinstance(reply, dict) and "peak_rss_mib" in reply:
+        # The child's own peak: RUSAGE_CHILDREN in the parent mixes in every earlier child.
+        _log.debug("GPS parse child peak RSS %.1f MiB", reply["peak_rss_mib"])
     if isinstance(reply, dict) and reply.get("ok") is True:
         return int(reply["points"])
     if isinstance(reply, dict) and {"code", "detail", "fix"} <= set(reply):
@@ -169,6 +174,7 @@ def _child_main(argv: list[str]) -> int:
             "detail": f"parsing the GPS file needs more than {limits.max_memory_mb} MB",
             "fix": _FIX_TOO_COMPLEX,
         }
+    reply["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(reply), flush=True)
     return 0
 

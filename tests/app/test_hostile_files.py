@@ -11,8 +11,8 @@ and the parsing children stay under their address-space cap.
 
 import base64
 import hashlib
+import logging
 import os
-import resource
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -637,24 +637,33 @@ BIG_ITEMS = {
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BIG_ITEMS))
 def test_big_hostile_file_is_refused_in_bounded_memory(
-    stack: Stack, name: str, record_property: Callable[[str, object], None]
+    stack: Stack,
+    name: str,
+    record_property: Callable[[str, object], None],
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     item = BIG_ITEMS[name]()
     drive_id = new_drive(stack.http, stack.keys)
     _reset_peak_rss()
     rss_before_kib = _status_kib("VmRSS")
-    resp, url = send(stack, drive_id, item)
+    with caplog.at_level(logging.DEBUG, logger="ml.gps.sandbox"):
+        resp, url = send(stack, drive_id, item)
     growth_mib = (_status_kib("VmHWM") - rss_before_kib) / 1024
-    children_peak_mib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    print(
-        f"{name}: server RSS growth {growth_mib:.0f} MiB, children peak {children_peak_mib:.0f} MiB"
-    )
+    # Each parsing child reports its own peak: RUSAGE_CHILDREN would mix in every child this
+    # test process ever waited for (a training run of another test, say).
+    child_peaks_mib = [
+        float(r.args[0])  # type: ignore[index]
+        for r in caplog.records
+        if r.name == "ml.gps.sandbox" and r.msg.startswith("GPS parse child peak RSS")
+    ]
+    print(f"{name}: server RSS growth {growth_mib:.0f} MiB, parse children {child_peaks_mib} MiB")
     record_property("status", resp.status_code)
     record_property("rss_growth_mib", round(growth_mib, 1))
-    record_property("children_peak_mib", round(children_peak_mib, 1))
+    record_property("children_peak_mib", max(child_peaks_mib, default=0.0))
     record_property("files_outside_root", len(files_outside_storage(stack)))
     assert_clear_problem(resp, item.expected)
     assert_nothing_kept(stack, drive_id, url)
     assert growth_mib < SERVER_RSS_GROWTH_MIB
-    # The parsing child runs under RLIMIT_AS = probe_memory_mb, so its RSS cannot pass it.
-    assert children_peak_mib < stack.settings.probe_memory_mb
+    # The parse ran in a child (it replied), under RLIMIT_AS = probe_memory_mb.
+    assert child_peaks_mib
+    assert max(child_peaks_mib) < stack.settings.probe_memory_mb
