@@ -652,9 +652,9 @@ def test_big_hostile_file_is_refused_in_bounded_memory(
     # Each parsing child reports its own peak: RUSAGE_CHILDREN would mix in every child this
     # test process ever waited for (a training run of another test, say).
     child_peaks_mib = [
-        float(r.args[0])  # type: ignore[index]
+        float(r.getMessage().split()[-2])  # "GPS parse child peak RSS 659.4 MiB"
         for r in caplog.records
-        if r.name == "ml.gps.sandbox" and r.msg.startswith("GPS parse child peak RSS")
+        if r.name == "ml.gps.sandbox" and r.getMessage().startswith("GPS parse child peak RSS")
     ]
     print(f"{name}: server RSS growth {growth_mib:.0f} MiB, parse children {child_peaks_mib} MiB")
     record_property("status", resp.status_code)
