@@ -54,8 +54,10 @@ from pyproj import Transformer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from ml.roadmap.build import AreaMapConfig
 from ml.roadmap.chicago import CHICAGO_CRS, read_trips
 from ml.roadmap.graph import Intersection
+from ml.roadmap.proposals import PROPOSAL_SOURCES, ProposalConfig
 from ml.roadmap.score import RoadGraph, ScoreConfig, driven_truth, score_map
 from ml.roadmap.score_io import read_mapconstruction
 from ml.roadmap.skeleton import skeleton_lines_m
@@ -276,14 +278,14 @@ def truth_junctions(ds: DataSet, config: ScoreConfig) -> list[Intersection]:
 
 
 def navloc(
-    ds: DataSet, given: list[Intersection] | None, work: Path
-) -> tuple[list[FloatArray], float]:
+    ds: DataSet, given: list[Intersection] | None, work: Path, conf: AreaMapConfig
+) -> list[FloatArray]:
     """The product's build on the data set's tracks; its map.geojson lines in the metric frame."""
     files = [TraceFile(f"trip{i:05d}", t) for i, t in enumerate(ds.tracks)]
     area = area_for_tracks(ds.tracks)
     if work.exists():
         shutil.rmtree(work)  # build_area_map reuses a finished build: time a fresh one
-    out = build_folder_map(files, area, given, work)
+    out = build_folder_map(files, area, given, work, conf)
     doc = json.loads((out / "map.geojson").read_text())
     lines = []
     for f in doc["features"]:
@@ -315,14 +317,16 @@ def scored(ds: DataSet, lines: list[FloatArray], config: ScoreConfig) -> dict[st
     }
 
 
-def run_builder(ds: DataSet, builder: str, config: ScoreConfig, console: Console) -> dict[str, Any]:
+def run_builder(
+    ds: DataSet, builder: str, config: ScoreConfig, conf: AreaMapConfig, console: Console
+) -> dict[str, Any]:
     work = CACHE / "builds" / f"{ds.name}_{builder}"
     given = truth_junctions(ds, config) if builder == "navloc_given" else None
     # Wall time on a shared machine counts the neighbours' load; the process's CPU time beside
     # it is what the build itself spent (all its threads).
     wall0, cpu0 = time.perf_counter(), time.process_time()
     try:
-        lines = skeleton(ds) if builder == "skeleton" else navloc(ds, given, work)
+        lines = skeleton(ds) if builder == "skeleton" else navloc(ds, given, work, conf)
     except ValueError as exc:  # a build that fails is a row of the table, not a crash
         console.print(f"[red]{ds.name} / {builder}: FAILED: {exc}[/red]")
         # No map scores as an empty one: nothing drawn, nothing found.
@@ -455,7 +459,14 @@ def main() -> int:
     ap.add_argument("--only", nargs="+", default=None, help="data sets to run (default all)")
     ap.add_argument("--builders", nargs="+", choices=BUILDERS, default=list(BUILDERS))
     ap.add_argument("--out", type=Path, default=RESULTS / "map_real.json")
+    ap.add_argument(
+        "--source",
+        choices=PROPOSAL_SOURCES,
+        default=ProposalConfig().source,
+        help="where navloc_proposed's nodes come from (ProposalConfig.source)",
+    )
     a = ap.parse_args()
+    conf = AreaMapConfig(proposal=ProposalConfig(source=a.source))
     config = ScoreConfig(topo_seeds=300 if a.quick else 1000)
     console = Console()
     doc: dict[str, Any] = {
@@ -464,6 +475,7 @@ def main() -> int:
             "roadmap_dirty": bool(_git("status", "--porcelain", "--", "ml/roadmap")),
             "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
             "command": "bench/map_real.py" + (" --quick" if a.quick else ""),
+            "proposal_source": a.source,
             "machine": f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores",
             "topo_seeds": config.topo_seeds,
             "seed": SEED,
@@ -481,7 +493,7 @@ def main() -> int:
             row: dict[str, Any] = {"about": ds.about, "builders": {}}
             for builder in a.builders:
                 bar.update(task, description=f"{ds.name}: {builder}")
-                r = run_builder(ds, builder, config, console)
+                r = run_builder(ds, builder, config, conf, console)
                 row["builders"][builder] = r
                 if "failed" not in r:
                     console.print(

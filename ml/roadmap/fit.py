@@ -343,7 +343,12 @@ def neighbour_data(
 ) -> tuple[FloatArray, FloatArray]:
     """Own 1 m samples plus neighbours' ends, on the parameter s in [-delta, L + delta]."""
     step, delta = config.sample_step_m, config.delta_m
-    d_parts = [seg.sample_d_m(step)]
+    own = seg.sample_d_m(step)
+    if own.size <= 2 * (seg.degree + 1):
+        # A segment a few metres long (two discs all but touching) has fewer 1 m samples than
+        # its polynomial has coefficients; its own fit sampled more densely is as good data.
+        own = np.linspace(0.0, seg.length_m, 2 * (seg.degree + 1) + 1)
+    d_parts = [own]
     xy_parts = [seg.xy_m(d_parts[0])]
     for p in predecessors(seg.seg_id, segments):
         other = segments[p]

@@ -62,10 +62,14 @@ from scipy.spatial import cKDTree
 from ml.roadmap.align import align_passes
 from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
+from ml.roadmap.skeleton import line_ends, skeleton_lines_m
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
+
+
+PROPOSAL_SOURCES = ("events", "skeleton", "union")
 
 
 @dataclass(frozen=True)
@@ -108,8 +112,19 @@ class ProposalConfig:
     # 20.1 m apart (radii 10 m) stopped merging and the map on them fell from GEO / TOPO F1
     # 0.900 / 0.763 to 0.896 / 0.745 (seed 7: 0.948 / 0.735 -> 0.946 / 0.699; bench/map_nodes.py).
     realign_max_degree: int = 16
+    # Which nodes: "events" (1-7 above), "skeleton" (where the density skeleton's lines meet
+    # or stop, _skeleton_nodes) or "union" (the events' nodes plus the skeleton's away from
+    # them).
+    source: str = "events"
+    skeleton_join_m: float = 6.0  # skeleton line ends this close are one place
+    skeleton_radius_m: float = 15.0  # the disc of a skeleton node
+    skeleton_split_m: float = 0.0  # > 0: also a node every this much along a longer line
 
     def __post_init__(self) -> None:
+        if self.source not in PROPOSAL_SOURCES:
+            raise ValueError(f"source must be one of {PROPOSAL_SOURCES}, got {self.source!r}")
+        if not (self.skeleton_join_m > 0 and self.skeleton_radius_m > 0):
+            raise ValueError("skeleton_join_m and skeleton_radius_m must be > 0")
         positive = (
             self.step_m,
             self.tangent_m,
@@ -573,6 +588,17 @@ def propose_nodes(
     "p1", ... follow the centres' x, then y. Overlapping discs are left as they are:
     NodeIndex.build merges them, as it does for admin-given nodes.
     """
+    if config.source == "skeleton":
+        return _skeleton_nodes(tracks_xy_m, config)
+    nodes = _event_nodes(tracks_xy_m, config, build)
+    if config.source == "union":
+        nodes = _with_skeleton_nodes(nodes, _skeleton_nodes(tracks_xy_m, config))
+    return nodes
+
+
+def _event_nodes(
+    tracks_xy_m: Sequence[FloatArray], config: ProposalConfig, build: MapBuildConfig | None
+) -> list[Intersection]:
     nodes = _propose_once(tracks_xy_m, config)
     for _ in range(config.realign_rounds):
         if not nodes:
@@ -582,6 +608,53 @@ def propose_nodes(
         aligned, _ = align_passes(tracks_xy_m, NodeIndex.build(nodes), realign)
         nodes = _propose_once(aligned, config)
     return nodes
+
+
+def _skeleton_nodes(
+    tracks_xy_m: Sequence[FloatArray], config: ProposalConfig
+) -> list[Intersection]:
+    """Junctions (>= 3 line ends) and dead ends (1) of the tracks' density skeleton
+    (ml.roadmap.skeleton), as skeleton_radius_m discs, ids s0, s1, ...
+
+    The skeleton counts where traces go, not where they part, so it also finds the junctions
+    every pass drives straight through and the ends of roads driven to a stop: the map build
+    only fits a road between two nodes, and without a node at its end a dead end is never
+    drawn. Two ends (one line going on) are no node.
+    """
+    lines = skeleton_lines_m([np.asarray(t, dtype=np.float64) for t in tracks_xy_m])
+    xy, degree = line_ends(lines, config.skeleton_join_m)
+    keep = xy[degree != 2]
+    if config.skeleton_split_m > 0:
+        keep = np.concatenate([keep, *(_along(line, config.skeleton_split_m) for line in lines)])
+    order = np.lexsort((keep[:, 1], keep[:, 0]))
+    r = config.skeleton_radius_m
+    return [
+        Intersection(f"s{i}", float(keep[k, 0]), float(keep[k, 1]), r) for i, k in enumerate(order)
+    ]
+
+
+def _along(line: FloatArray, split_m: float) -> FloatArray:
+    """Points splitting the polyline into equal parts no longer than split_m (ends excluded)."""
+    s = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))))
+    parts = math.ceil(s[-1] / split_m)
+    q = np.linspace(0.0, s[-1], parts + 1)[1:-1]
+    return np.stack([np.interp(q, s, line[:, c]) for c in range(2)], axis=1).reshape(-1, 2)
+
+
+def _with_skeleton_nodes(
+    nodes: list[Intersection], skeleton: list[Intersection]
+) -> list[Intersection]:
+    """The event nodes, plus each skeleton node whose disc overlaps none of theirs."""
+    if not nodes:
+        return skeleton
+    centres = np.array([[n.x_m, n.y_m] for n in nodes])
+    radii = np.array([n.radius_m for n in nodes])
+    out = list(nodes)
+    for s in skeleton:
+        gap = np.hypot(centres[:, 0] - s.x_m, centres[:, 1] - s.y_m) - radii - s.radius_m
+        if np.all(gap > 0):
+            out.append(Intersection(f"p{len(out)}", s.x_m, s.y_m, s.radius_m))
+    return out
 
 
 def _propose_once(tracks_xy_m: Sequence[FloatArray], config: ProposalConfig) -> list[Intersection]:

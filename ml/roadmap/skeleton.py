@@ -23,6 +23,9 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import shapely
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -267,3 +270,19 @@ def _drop_small_components(lines: list[FloatArray], min_m: float) -> list[FloatA
     for i, line in enumerate(lines):
         total[find(i)] = total.get(find(i), 0.0) + float(np.sum(np.hypot(*np.diff(line, axis=0).T)))
     return [line for i, line in enumerate(lines) if total[find(i)] >= min_m]
+
+
+def line_ends(lines: Sequence[FloatArray], join_m: float) -> tuple[FloatArray, IntArray]:
+    """Where the skeleton's lines meet or stop: (K, 2) places and the number of line ends at
+    each. Ends closer than join_m (single linkage) are one place: thinning leaves a junction
+    as a few pixels, so its chains end a cell or two apart. A loop's two ends both count."""
+    if not lines:
+        return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+    ends = np.array([p for line in lines for p in (line[0], line[-1])], dtype=np.float64)
+    pairs = cKDTree(ends).query_pairs(join_m, output_type="ndarray")
+    n = len(ends)
+    adjacency = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    k, label = connected_components(adjacency, directed=False)
+    count = np.bincount(label, minlength=k)
+    centre = np.stack([np.bincount(label, ends[:, c], minlength=k) for c in range(2)], axis=1)
+    return centre / count[:, None], count.astype(np.int64)

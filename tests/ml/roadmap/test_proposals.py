@@ -13,6 +13,7 @@ from ml.roadmap.align import align_passes, build_map
 from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
 from ml.roadmap.proposals import ProposalConfig, match_node_ids, propose_nodes
+from ml.roadmap.skeleton import line_ends
 from tests.ml.roadmap.crossroads import ROUTES, drive, nodes
 
 GPS_SIGMA_M = 2.0  # smoothed phone GPS: ~2-3 m off the lane, slowly varying
@@ -304,3 +305,97 @@ def test_rebuild_on_shifted_tracks_keeps_ids(crossroads_tracks: list[np.ndarray]
     moved = [t + np.array([3.0, -2.0]) for t in crossroads_tracks]
     second = match_node_ids(first, propose_nodes(moved))
     assert [n.node_id for n in second] == [n.node_id for n in first]
+
+
+# --------------------------------------------------------------------------- skeleton nodes
+
+
+def test_line_ends_joins_a_junction_and_keeps_ends_apart() -> None:
+    # Three lines whose ends near the origin lie a cell or two apart, as thinning leaves them.
+    lines = [
+        np.array([[-100.0, 0.0], [-1.0, 0.0]]),
+        np.array([[1.0, 0.5], [100.0, 0.0]]),
+        np.array([[0.0, 2.0], [0.0, 100.0]]),
+    ]
+    xy, count = line_ends(lines, join_m=6.0)
+    assert sorted(count.tolist()) == [1, 1, 1, 3]
+    junction = xy[count == 3][0]
+    assert np.hypot(*junction) < 1.5
+    far = xy[count == 1]
+    assert np.all(np.hypot(far[:, 0], far[:, 1]) > 99.0)
+
+
+def test_skeleton_source_finds_the_junction_and_the_road_ends() -> None:
+    out = propose_nodes(_t_junction_tracks(3), ProposalConfig(source="skeleton"))
+    xy = np.array([[n.x_m, n.y_m] for n in out])
+    # The T's centre and its three ends (west, east, north), nothing else.
+    expected = np.array([[0.0, 0.0], [-200.0, 0.0], [200.0, 0.0], [0.0, 200.0]])
+    dist = np.linalg.norm(xy[:, None, :] - expected[None, :, :], axis=2)
+    assert len(out) == 4
+    assert np.all(dist.min(axis=0) < 12.0), dist.min(axis=0)
+    assert all(n.radius_m == ProposalConfig().skeleton_radius_m for n in out)
+
+
+def test_skeleton_split_puts_nodes_along_long_roads() -> None:
+    config = ProposalConfig(source="skeleton", skeleton_split_m=60.0)
+    out = propose_nodes(_t_junction_tracks(3), config)
+    xy = np.array([[n.x_m, n.y_m] for n in out])
+    on_stem = np.sort(xy[np.abs(xy[:, 0]) < 10.0, 1])
+    # The 200 m stem in parts of at most 60 m: its junction, end and three nodes between.
+    assert on_stem.size == 5
+    assert np.all(np.diff(on_stem) <= 60.0 + 12.0)
+
+
+def test_union_adds_only_skeleton_nodes_away_from_the_event_nodes() -> None:
+    tracks = _t_junction_tracks(3)
+    events = propose_nodes(tracks)
+    union = propose_nodes(tracks, ProposalConfig(source="union"))
+    assert union[: len(events)] == events
+    added = union[len(events) :]
+    assert len(added) == 3  # the three road ends; the junction is the events' node
+    for a in added:
+        assert all(
+            math.hypot(a.x_m - e.x_m, a.y_m - e.y_m) > a.radius_m + e.radius_m for e in events
+        )
+
+
+def _short_trips(seed: int, trip_m: float) -> list[np.ndarray]:
+    """One 1 km two-way straight road driven by trips of trip_m starting anywhere on it."""
+    rng = np.random.default_rng(seed)
+    tracks = []
+    for k in range(60):
+        start = rng.uniform(0.0, 1000.0 - trip_m)
+        s = np.arange(start, start + trip_m, 0.5)
+        lane = -1.5 if k % 2 == 0 else 1.5
+        xy = np.stack((s, np.full_like(s, lane)), axis=1)
+        xy = xy if k % 2 == 0 else xy[::-1]
+        tracks.append(xy + _gps_error(xy.shape[0], rng))
+    return tracks
+
+
+def test_split_nodes_map_a_road_longer_than_every_trip() -> None:
+    # A segment is fitted from passes that cross both of its nodes' rims; with nodes only at
+    # the road's ends, no 300 m trip ever completes the 1 km road.
+    tracks = _short_trips(5, trip_m=300.0)
+    built = {}
+    for split in (0.0, 100.0):
+        nodes_ = propose_nodes(tracks, ProposalConfig(source="skeleton", skeleton_split_m=split))
+        road_map = build_map(tracks, NodeIndex.build(nodes_), MapBuildConfig())
+        # Roads and the straight-on turns through the nodes between them: the drawn length.
+        built[split] = sum(seg.length_m for seg in road_map.segments.values())
+    assert built[0.0] < 100.0
+    assert built[100.0] > 2 * 800.0  # both directions, most of the kilometre
+
+
+def test_segment_between_all_but_touching_discs_is_fitted() -> None:
+    # Two discs 1 m apart, driven through: the one road between them, ~1 m long and with no
+    # neighbour segment, has fewer 1 m samples than a cubic has coefficients.
+    rng = np.random.default_rng(2)
+    tracks = []
+    for _ in range(6):
+        xy = np.stack((np.arange(-50.0, 50.0, 0.5), np.zeros(200)), axis=1)
+        tracks.append(xy + rng.normal(0.0, 0.2, xy.shape))
+    discs = [Intersection("a", -10.5, 0.0, 10.0), Intersection("b", 10.5, 0.0, 10.0)]
+    road_map = build_map(tracks, NodeIndex.build(discs), MapBuildConfig())
+    (road,) = road_map.roads()
+    assert road_map.segments[road].length_m < 3.0
