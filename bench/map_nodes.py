@@ -63,7 +63,7 @@ from ml.roadmap.align import build_map, join_stats
 from ml.roadmap.export import centreline_geojson
 from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
-from ml.roadmap.proposals import ProposalConfig, propose_nodes
+from ml.roadmap.proposals import PROPOSAL_SOURCES, ProposalConfig, propose_nodes
 
 FloatArray = npt.NDArray[np.float64]
 RECALL_M = 10.0  # issue 6: a proposal within 10 m of a true intersection
@@ -417,13 +417,16 @@ def main() -> int:
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "map_nodes")
     ap.add_argument("--scale-km", type=float, default=350.0, help="timing run size (0: skip)")
     ap.add_argument("--no-score", action="store_true", help="skip build_map + GEO / TOPO")
+    ap.add_argument("--source", choices=PROPOSAL_SOURCES, default=ProposalConfig().source)
+    ap.add_argument("--split-m", type=float, default=ProposalConfig().skeleton_split_m)
     a = ap.parse_args()
+    proposal = ProposalConfig(source=a.source, skeleton_split_m=a.split_m)
     a.dir.mkdir(parents=True, exist_ok=True)
     world = cached_gps_world(a.gps_only, a.minutes, a.seed, a.dir)
     km = sum(float(np.hypot(*np.diff(t, axis=0).T).sum()) for t in world.gps_tracks_m) / 1e3
     truth = true_nodes(world, a.dir)
     t0, c0 = time.perf_counter(), time.process_time()
-    props = propose_nodes(world.gps_tracks_m, ProposalConfig())
+    props = propose_nodes(world.gps_tracks_m, proposal)
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     m = node_metrics(truth, props)
     print(f"world {a.dir}: {len(world.gps_tracks_m)} GPS pieces, {km:.1f} km, "
@@ -447,7 +450,7 @@ def main() -> int:
         n_pts = sum(t.shape[0] for t in big)
         big_km = sum(float(np.hypot(*np.diff(t, axis=0).T).sum()) for t in big) / 1e3
         t0, c0 = time.perf_counter(), time.process_time()
-        big_props = propose_nodes(big, ProposalConfig())
+        big_props = propose_nodes(big, proposal)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         mb = node_metrics(truth, big_props)
         print(f"scaled to {len(big)} tracks, {big_km:.0f} km, {n_pts} points: "

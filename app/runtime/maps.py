@@ -117,14 +117,19 @@ def _road_graph(road_map: RoadMap) -> tuple[RoadGraph, list[RoadId]]:
     """The map's roads as the planner's graph; turns: every in/out pair at a node.
 
     A pair never driven is still a turn one could take (that is what the plan should send a
-    driver to), except straight back where one came from.
+    driver to), except straight back where one came from, unless that is the only way on:
+    at a dead end (a road's end, where the traces stop) the driver turns round.
     """
     roads = road_map.roads()
     index = {r: i for i, r in enumerate(roads)}
+    onward = collections.defaultdict(set)
+    for r in roads:
+        onward[r.from_node].add(r.to_node)
     turns = {
         (index[a], index[b])
         for a, b in itertools.product(roads, roads)
-        if a.to_node == b.from_node and b.to_node != a.from_node
+        if a.to_node == b.from_node
+        and (b.to_node != a.from_node or onward[a.to_node] == {a.from_node})
     }
     graph = RoadGraph(
         road_from={i: r.from_node for r, i in index.items()},

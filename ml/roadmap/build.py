@@ -26,6 +26,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from ml.annotate import AnnotateConfig
 from ml.geo import LocalFrame
 from ml.roadmap.align import build_map_aligned, join_stats
 from ml.roadmap.evidence import BranchConfig
@@ -34,7 +35,13 @@ from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
 from ml.roadmap.mapjson import map_json_bytes, road_map_to_json
 from ml.roadmap.plots import map_over_traces_png
-from ml.roadmap.proposals import ProposalConfig, match_node_ids, propose_nodes
+from ml.roadmap.proposals import (
+    ProposalConfig,
+    match_node_ids,
+    propose_nodes,
+    track_skeleton,
+    waypoints,
+)
 from ml.roadmap.refine import (
     DriveCorrection,
     clip_passes,
@@ -62,6 +69,18 @@ class AreaMapConfig:
     build: MapBuildConfig = field(default_factory=MapBuildConfig)
     proposal: ProposalConfig = field(default_factory=ProposalConfig)
     sample_dt_s: float = MAP_SAMPLE_DT_S
+    # A trace's gap (never bridged) is a fix interval longer than this many times its own
+    # median interval, and at least the annotation's 5 s (CleanConfig.max_gap_s), at most
+    # max_gap_s: a logger writing a fix every 10-30 s has no gap at every fix, and the
+    # smoother then draws the car's path between fixes instead of no road at all.
+    gap_factor: float = 2.5
+    max_gap_s: float = 60.0
+    # Degree-2 nodes every this much along the roads the tracks' skeleton draws, between the
+    # map's nodes (proposed or accepted; ml.roadmap.proposals.waypoints); 0: none. Simulated
+    # trips of ~0.8 km (bench/map_real.py), GEO / TOPO F1 at 0 / 100 / 150 / 200 m: Helsinki
+    # 1 Hz 0.58 / 0.47, 0.92 / 0.82, 0.93 / 0.87, 0.93 / 0.89; grid 0.95 / 0.91, 0.98 / 0.96,
+    # -, 0.97 / 0.96. 150 m chosen there, Berlin and Chicago then measured once.
+    waypoint_split_m: float = 150.0
     # On proposed nodes (no admin list), nodes are also added where a road driven once or
     # twice leaves a confirmed one (ml.roadmap.evidence.branch_points), unless build.branch
     # says otherwise: Chicago, rare roads judged, GEO / TOPO F1 0.589 / 0.540 -> 0.620 / 0.563.
@@ -71,6 +90,10 @@ class AreaMapConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.sample_dt_s) and 0 < self.sample_dt_s <= 1.0):
             raise ValueError(f"sample_dt_s must be in (0, 1] s, got {self.sample_dt_s}")
+        if not (self.gap_factor > 0 and math.isfinite(self.max_gap_s) and self.max_gap_s > 0):
+            raise ValueError("gap_factor and max_gap_s must be > 0")
+        if not (math.isfinite(self.waypoint_split_m) and self.waypoint_split_m >= 0):
+            raise ValueError(f"waypoint_split_m must be >= 0, got {self.waypoint_split_m}")
 
 
 @dataclass(frozen=True)
@@ -204,13 +227,26 @@ def _pieces(
 ) -> _Pieces:
     out = _Pieces([], [], [])
     for i, drive in enumerate(drives):
-        passes = sampled_passes(drive.track, area.frame, conf.sample_dt_s)
+        passes = sampled_passes(
+            drive.track, area.frame, conf.sample_dt_s, _trace_config(conf, drive.track)
+        )
         for t, xy in clip_passes(passes, area.box_m):
             out.owners.append(drive.drive_id)
             out.times_s.append(t)
             out.xy_m.append(xy)
         say(0.4 * (i + 1) / len(drives), f"smoothed drive {i + 1}")
     return out
+
+
+def _trace_config(conf: AreaMapConfig, track: Track) -> AnnotateConfig:
+    """The annotation's cleaning with the gap scaled to the trace's rate (AreaMapConfig)."""
+    base = AnnotateConfig()
+    dt = np.diff(track.t_s)
+    dt = dt[dt > 0]
+    if dt.size == 0:
+        return base
+    gap_s = min(max(base.clean.max_gap_s, conf.gap_factor * float(np.median(dt))), conf.max_gap_s)
+    return replace(base, clean=replace(base.clean, max_gap_s=gap_s))
 
 
 def node_id(number: int) -> str:
@@ -220,11 +256,11 @@ def node_id(number: int) -> str:
 
 
 def _named_proposals(
-    conf: AreaMapConfig, nodes: AreaNodes, tracks: list[np.ndarray]
+    conf: AreaMapConfig, nodes: AreaNodes, tracks: list[np.ndarray], lines: list[np.ndarray]
 ) -> tuple[list[Intersection], int]:
     """Proposals with the ids of the known nodes near them, the rest named n<k> afresh;
     and the next free number."""
-    proposed = match_node_ids(nodes.known, propose_nodes(tracks, conf.proposal))
+    proposed = match_node_ids(nodes.known, propose_nodes(tracks, conf.proposal, lines=lines))
     known_ids = {n.node_id for n in nodes.known}
     number = nodes.next_node_number
     named = []
@@ -302,7 +338,8 @@ def _build_into(
     pieces = _pieces(conf, drives, area, say)
     tracks = pieces.xy_m
     say(0.4, "proposing nodes")
-    proposed, next_number = _named_proposals(conf, nodes, tracks)
+    lines = track_skeleton(tracks)
+    proposed, next_number = _named_proposals(conf, nodes, tracks, lines)
     use, node_source = (
         (list(nodes.accepted), "accepted") if nodes.accepted else (proposed, "proposed")
     )
@@ -312,7 +349,10 @@ def _build_into(
             proposed,
             next_number,
         )
-    say(0.5, f"fitting segments between {len(use)} nodes")
+    # The build's own: in the map, not among the area's nodes or proposals.
+    between = waypoints(lines, use, conf.waypoint_split_m, conf.proposal.skeleton_radius_m)
+    say(0.5, f"fitting segments between {len(use)} nodes and {len(between)} waypoints")
+    use = use + between
     build = conf.build
     if node_source == "proposed" and build.branch is None:
         build = replace(build, branch=conf.branch_proposed)
@@ -327,6 +367,7 @@ def _build_into(
         "track_km": _track_km(tracks),
         "nodes": len(road_map.nodes.nodes),
         "proposed_nodes": len(proposed),
+        "waypoints": len(between),
         "roads": len(road_map.roads()),
         "turns": len(road_map.turns()),
         "road_km": round(sum(road_map.segments[r].length_m for r in road_map.roads()) / 1000, 3),

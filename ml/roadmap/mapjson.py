@@ -8,7 +8,8 @@ readers that cannot evaluate polynomials (dashboards, the GIS export, other lang
   are metres east / north of it, and lat / lon follow from them.
 - ``sample_step_m``: the map's sampling step (the paper samples every 1 m).
 - ``nodes``: id, centre x_m / y_m and lat / lon, radius_m; already merged (ml.roadmap.graph),
-  so rebuilding must not merge them again.
+  so rebuilding must not merge them again. Ids ``w<k>`` are the build's waypoints along long
+  roads (ml.roadmap.proposals.waypoints), not the area's nodes.
 - ``roads``: the directed roads, with the turns that leave each one's end (the graph).
 - ``segments``: per road and turn segment: id (its ``str``), kind ``road`` / ``turn``, the
   nodes, length_m, n_traversals, n_samples, the polynomial ``poly`` (``coef`` rows

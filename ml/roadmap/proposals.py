@@ -115,10 +115,9 @@ class ProposalConfig:
     # Which nodes: "events" (1-7 above), "skeleton" (where the density skeleton's lines meet
     # or stop, _skeleton_nodes) or "union" (the events' nodes plus the skeleton's away from
     # them).
-    source: str = "events"
+    source: str = "skeleton"
     skeleton_join_m: float = 6.0  # skeleton line ends this close are one place
     skeleton_radius_m: float = 15.0  # the disc of a skeleton node
-    skeleton_split_m: float = 0.0  # > 0: also a node every this much along a longer line
 
     def __post_init__(self) -> None:
         if self.source not in PROPOSAL_SOURCES:
@@ -580,6 +579,7 @@ def propose_nodes(
     tracks_xy_m: Sequence[FloatArray],
     config: ProposalConfig = ProposalConfig(),
     build: MapBuildConfig | None = None,
+    lines: Sequence[FloatArray] | None = None,
 ) -> list[Intersection]:
     """Dense smoothed tracks (each (N, 2), local frame, ~1 m apart) -> proposed nodes.
 
@@ -588,11 +588,17 @@ def propose_nodes(
     "p1", ... follow the centres' x, then y. Overlapping discs are left as they are:
     NodeIndex.build merges them, as it does for admin-given nodes.
     """
+    if config.source != "events" and lines is None:
+        lines = track_skeleton(tracks_xy_m)
     if config.source == "skeleton":
-        return _skeleton_nodes(tracks_xy_m, config)
+        return _skeleton_nodes(lines or [], config)
     nodes = _event_nodes(tracks_xy_m, config, build)
     if config.source == "union":
-        nodes = _with_skeleton_nodes(nodes, _skeleton_nodes(tracks_xy_m, config))
+        extra = _away_from(nodes, _skeleton_nodes(lines or [], config))
+        nodes += [
+            Intersection(f"p{len(nodes) + i}", n.x_m, n.y_m, n.radius_m)
+            for i, n in enumerate(extra)
+        ]
     return nodes
 
 
@@ -610,27 +616,50 @@ def _event_nodes(
     return nodes
 
 
-def _skeleton_nodes(
-    tracks_xy_m: Sequence[FloatArray], config: ProposalConfig
-) -> list[Intersection]:
+def track_skeleton(tracks_xy_m: Sequence[FloatArray]) -> list[FloatArray]:
+    """The tracks' density skeleton lines (ml.roadmap.skeleton); none without a track."""
+    tracks = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in tracks_xy_m]
+    if not any(t.shape[0] >= 2 for t in tracks):
+        return []
+    return skeleton_lines_m(tracks)
+
+
+def _skeleton_nodes(lines: Sequence[FloatArray], config: ProposalConfig) -> list[Intersection]:
     """Junctions (>= 3 line ends) and dead ends (1) of the tracks' density skeleton
-    (ml.roadmap.skeleton), as skeleton_radius_m discs, ids s0, s1, ...
+    (ml.roadmap.skeleton), as skeleton_radius_m discs, ids s0, s1, ... in x-then-y order.
 
     The skeleton counts where traces go, not where they part, so it also finds the junctions
     every pass drives straight through and the ends of roads driven to a stop: the map build
     only fits a road between two nodes, and without a node at its end a dead end is never
     drawn. Two ends (one line going on) are no node.
     """
-    lines = skeleton_lines_m([np.asarray(t, dtype=np.float64) for t in tracks_xy_m])
-    xy, degree = line_ends(lines, config.skeleton_join_m)
-    keep = xy[degree != 2]
-    if config.skeleton_split_m > 0:
-        keep = np.concatenate([keep, *(_along(line, config.skeleton_split_m) for line in lines)])
-    order = np.lexsort((keep[:, 1], keep[:, 0]))
-    r = config.skeleton_radius_m
+    xy, degree = line_ends(list(lines), config.skeleton_join_m)
+    return _discs(xy[degree != 2], config.skeleton_radius_m, "s")
+
+
+def _discs(xy: FloatArray, radius_m: float, prefix: str) -> list[Intersection]:
+    order = np.lexsort((xy[:, 1], xy[:, 0]))
     return [
-        Intersection(f"s{i}", float(keep[k, 0]), float(keep[k, 1]), r) for i, k in enumerate(order)
+        Intersection(f"{prefix}{i}", float(xy[k, 0]), float(xy[k, 1]), radius_m)
+        for i, k in enumerate(order)
     ]
+
+
+def waypoints(
+    lines: Sequence[FloatArray], nodes: Sequence[Intersection], split_m: float, radius_m: float
+) -> list[Intersection]:
+    """Degree-2 nodes w0, w1, ... along the skeleton lines, splitting each into equal parts
+    no longer than split_m, except where a disc would overlap one of `nodes`.
+
+    A segment is fitted from the passes that cross both of its nodes' rims, so a road longer
+    than the trips driving it is never drawn between its junctions alone (a trip that starts
+    and ends between two nodes adds nothing). Nodes every split_m along it give those trips
+    complete passes of the parts they drive; they add no junction, only straight-on turns.
+    """
+    if split_m <= 0 or not lines:
+        return []
+    xy = np.concatenate([_along(np.asarray(line), split_m) for line in lines])
+    return _away_from(list(nodes), _discs(xy, radius_m, "w"))
 
 
 def _along(line: FloatArray, split_m: float) -> FloatArray:
@@ -641,20 +670,17 @@ def _along(line: FloatArray, split_m: float) -> FloatArray:
     return np.stack([np.interp(q, s, line[:, c]) for c in range(2)], axis=1).reshape(-1, 2)
 
 
-def _with_skeleton_nodes(
-    nodes: list[Intersection], skeleton: list[Intersection]
-) -> list[Intersection]:
-    """The event nodes, plus each skeleton node whose disc overlaps none of theirs."""
+def _away_from(nodes: list[Intersection], extra: list[Intersection]) -> list[Intersection]:
+    """The extra discs that overlap none of the nodes' discs."""
     if not nodes:
-        return skeleton
+        return extra
     centres = np.array([[n.x_m, n.y_m] for n in nodes])
     radii = np.array([n.radius_m for n in nodes])
-    out = list(nodes)
-    for s in skeleton:
-        gap = np.hypot(centres[:, 0] - s.x_m, centres[:, 1] - s.y_m) - radii - s.radius_m
-        if np.all(gap > 0):
-            out.append(Intersection(f"p{len(out)}", s.x_m, s.y_m, s.radius_m))
-    return out
+    return [
+        e
+        for e in extra
+        if np.all(np.hypot(centres[:, 0] - e.x_m, centres[:, 1] - e.y_m) > radii + e.radius_m)
+    ]
 
 
 def _propose_once(tracks_xy_m: Sequence[FloatArray], config: ProposalConfig) -> list[Intersection]:

@@ -9,6 +9,7 @@ the map: it may be forbidden) and makes a route continue from the road the car i
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass
 from typing import Literal
 
@@ -113,8 +114,11 @@ def plan_route(
     total = max(lengths[0] - arc, 0.0) + sum(lengths[1:])
     instructions = []
     dist = max(lengths[0] - arc, 0.0)
+    # A driver is told what to do where there is a choice: a node whose incoming road has one
+    # way on (a waypoint of the map build, a bend) gets no instruction.
+    ways_on = Counter(t.in_road for t in road_map.turns())
     for seg_id, length in zip(path[1:], lengths[1:], strict=True):
-        if isinstance(seg_id, TurnId):
+        if isinstance(seg_id, TurnId) and ways_on[seg_id.in_road] > 1:
             maneuver, angle = classify_turn(seg_id, road_map, config)
             instructions.append(Instruction(seg_id.node, maneuver, math.degrees(angle), dist))
         dist += length

@@ -206,12 +206,14 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     assert job["status"] == "succeeded", job["error"]
     assert job["progress"] == 1.0 and job["result"]["version"] == 1
 
-    # Every corner of the block is proposed, within 10 m; nothing on the straight sides.
+    # Every corner of the block is proposed, within 10 m, and the arms' far ends, where the
+    # traces stop; nothing on the straight sides.
     proposals = http.get(f"/v1/areas/{area_id}/node-proposals", headers=admin).json()
     for corner in CORNERS.values():
         assert any(_near(p["lat"], p["lon"], corner, 10.0) for p in proposals), proposals
+    places = [*CORNERS.values(), *ARMS.values()]
     for p in proposals:
-        assert any(_near(p["lat"], p["lon"], c, 25.0) for c in CORNERS.values()), p
+        assert any(_near(p["lat"], p["lon"], c, 25.0) for c in places), p
 
     [version] = http.get(f"/v1/areas/{area_id}/maps", headers=driver).json()
     assert (version["version"], version["active"], version["node_source"]) == (1, True, "proposed")
@@ -298,7 +300,10 @@ def test_map_from_proposed_nodes_then_admin_nodes(
         (2, True, "accepted"),
     ]
     doc2 = http.get(f"/v1/areas/{area_id}/maps/2/map.json", headers=driver).json()
-    assert {n["id"] for n in doc2["nodes"]} == {n["node_id"] for n in accepted}
+    # The accepted nodes, and the build's waypoints along the block's 300 m sides.
+    ids2 = {n["id"] for n in doc2["nodes"]}
+    assert {i for i in ids2 if not i.startswith("w")} == {n["node_id"] for n in accepted}
+    assert ids2 - {n["node_id"] for n in accepted}
     _assert_drive_labels(http, keys, drive_ids[1], (area_id, 2))
 
     # Back to version 1, by hand: one active version at a time.

@@ -27,6 +27,7 @@ from ml.roadmap.build import (
 )
 from ml.roadmap.graph import Intersection
 from ml.roadmap.mapjson import road_map_from_json
+from ml.roadmap.proposals import ProposalConfig
 from ml.track import Track
 from tests.ml.roadmap.crossroads import ARM_M, drive, nodes
 
@@ -79,9 +80,12 @@ def test_builds_the_map_and_refines_the_labelled_drives(
     assert result.node_source == "accepted"
     road_map, frame = road_map_from_json(json.loads((out / MAP_JSON).read_text()))
     assert frame.to_dict() == FRAME.to_dict()
-    assert {n.node_id for n in road_map.nodes.nodes} == {n.node_id for n in nodes()}
-    # Four arms, both ways; a turn for each route through C that is not straight on.
-    assert len(road_map.roads()) == 8 and result.stats["roads"] == 8
+    # The admin's nodes, and one waypoint halfway along each 200 m arm (the build's own).
+    ids = {n.node_id for n in road_map.nodes.nodes}
+    assert ids == {n.node_id for n in nodes()} | {f"w{i}" for i in range(4)}
+    assert result.stats["waypoints"] == 4
+    # Four arms in two parts each, both ways.
+    assert len(road_map.roads()) == 16 and result.stats["roads"] == 16
     assert result.stats["drives"] == len(ROUTES)
     assert json.loads((out / MAP_GEOJSON).read_text())["type"] == "FeatureCollection"
     assert (out / MAP_PNG).read_bytes()[:4] == b"\x89PNG"
@@ -128,24 +132,44 @@ def test_rerun_with_the_same_inputs_is_skipped_and_a_changed_input_rebuilds(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map"]
 
 
-def test_proposed_nodes_are_named_from_the_counter_and_kept_when_it_fails(
-    drives: list[AreaDrive], tmp_path: Path
-) -> None:
-    """No accepted nodes: the build fits between the proposals. At the crossroads only the
-    centre is a junction (the arms' ends are dead ends), so no road joins two nodes: the
-    build fails, with the proposals named for the caller to store."""
-    known = (Intersection("n7", 1.0, -1.0, 12.0),)  # the centre, from an earlier build
-    area_nodes = AreaNodes(accepted=(), known=known, next_node_number=9)
-    with pytest.raises(AreaMapError, match="no road between two nodes") as caught:
-        build_area_map(AreaMapConfig(), drives, area_nodes, AREA, tmp_path / "map")
-    proposed = caught.value.proposed
-    assert proposed is not None
+def _named_from_the_counter(proposed: list[Intersection], next_number: int) -> None:
     ids = [n.node_id for n in proposed]
     centre = next(n for n in proposed if np.hypot(n.x_m, n.y_m) < 10.0)
     assert centre.node_id == "n7"
     fresh = [i for i in ids if i != "n7"]
     assert fresh == [f"n{k}" for k in range(9, 9 + len(fresh))]
-    assert caught.value.next_node_number == 9 + len(fresh)
+    assert next_number == 9 + len(fresh)
+
+
+def test_proposed_nodes_are_named_from_the_counter_and_build_the_arms(
+    drives: list[AreaDrive], tmp_path: Path
+) -> None:
+    """No accepted nodes: the build fits between the proposals. The skeleton's nodes are the
+    centre, the four arms' dead ends and nodes along the 200 m arms; every arm is drawn."""
+    known = (Intersection("n7", 1.0, -1.0, 12.0),)  # the centre, from an earlier build
+    area_nodes = AreaNodes(accepted=(), known=known, next_node_number=9)
+    out_dir = build_area_map(AreaMapConfig(), drives, area_nodes, AREA, tmp_path / "map")
+    result = AreaMapResult.load(out_dir)
+    assert result.node_source == "proposed"
+    _named_from_the_counter(list(result.proposed), result.next_node_number)
+    ends = [n for n in nodes() if n.node_id != "C"]
+    for end in ends:  # a node near each arm's end
+        assert min(np.hypot(n.x_m - end.x_m, n.y_m - end.y_m) for n in result.proposed) < 15.0
+    assert result.stats["road_km"] > 4 * ARM_M * 0.5 / 1000  # most of the arms, both ways
+
+
+def test_proposals_are_kept_when_the_build_fails(drives: list[AreaDrive], tmp_path: Path) -> None:
+    """The branch-and-merge proposer finds only the centre here (the arms' ends are dead
+    ends) and, without waypoints, no road joins two nodes: the build fails, with the
+    proposals named for the caller to store."""
+    known = (Intersection("n7", 1.0, -1.0, 12.0),)
+    area_nodes = AreaNodes(accepted=(), known=known, next_node_number=9)
+    events = AreaMapConfig(proposal=ProposalConfig(source="events"), waypoint_split_m=0.0)
+    with pytest.raises(AreaMapError, match="no road between two nodes") as caught:
+        build_area_map(events, drives, area_nodes, AREA, tmp_path / "map")
+    proposed = caught.value.proposed
+    assert proposed is not None
+    _named_from_the_counter(list(proposed), caught.value.next_node_number)
     assert list(tmp_path.iterdir()) == []  # nothing half-written
 
 

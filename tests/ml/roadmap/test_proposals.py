@@ -12,10 +12,18 @@ import pytest
 from ml.roadmap.align import align_passes, build_map
 from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
-from ml.roadmap.proposals import ProposalConfig, match_node_ids, propose_nodes
+from ml.roadmap.proposals import (
+    ProposalConfig,
+    match_node_ids,
+    propose_nodes,
+    track_skeleton,
+    waypoints,
+)
 from ml.roadmap.skeleton import line_ends
 from tests.ml.roadmap.crossroads import ROUTES, drive, nodes
 
+# The branch-and-merge proposer (source "events"); the default is the skeleton's.
+EVENTS = ProposalConfig(source="events")
 GPS_SIGMA_M = 2.0  # smoothed phone GPS: ~2-3 m off the lane, slowly varying
 
 
@@ -59,7 +67,7 @@ def crossroads_tracks() -> list[np.ndarray]:
 
 @pytest.fixture(scope="module")
 def proposed(crossroads_tracks: list[np.ndarray]) -> list[Intersection]:
-    return propose_nodes(crossroads_tracks)
+    return propose_nodes(crossroads_tracks, EVENTS)
 
 
 def test_crossroads_gives_one_node_at_the_centre(proposed: list[Intersection]) -> None:
@@ -72,7 +80,7 @@ def test_crossroads_gives_one_node_at_the_centre(proposed: list[Intersection]) -
 
 
 def test_crossroads_found_from_clean_tracks_too(tracks: list[np.ndarray]) -> None:
-    out = propose_nodes(tracks)
+    out = propose_nodes(tracks, EVENTS)
     assert len(out) == 1
     assert math.hypot(out[0].x_m, out[0].y_m) < 5.0
 
@@ -93,7 +101,7 @@ def test_two_junctions_are_told_apart() -> None:
         for way in ways:
             dense = _polyline(np.array(way), 0.5)
             tracks.append(dense + _gps_error(dense.shape[0], rng))
-    out = propose_nodes(tracks)
+    out = propose_nodes(tracks, EVENTS)
     centres = np.array([[n.x_m, n.y_m] for n in out])
     assert len(out) == 2, centres
     assert np.linalg.norm(centres[0]) < 6.0
@@ -126,18 +134,18 @@ def test_realign_round_proposes_again_on_aligned_passes() -> None:
     # to the roads between the first proposals and proposes again on them. (Its gain is
     # measured on the drive world, bench/map_nodes.py; here it must keep the two nodes.)
     tracks = _offset_two_junction_tracks(np.random.default_rng(3), -200.0, 120.0, 200.0, 400.0)
-    once = dataclasses.replace(ProposalConfig(), realign_rounds=0)
+    once = dataclasses.replace(EVENTS, realign_rounds=0)
     first = propose_nodes(tracks, once)
-    realign = MapBuildConfig(max_degree=ProposalConfig().realign_max_degree)
+    realign = MapBuildConfig(max_degree=EVENTS.realign_max_degree)
     aligned, _ = align_passes(tracks, NodeIndex.build(first), realign)
-    out = propose_nodes(tracks)
+    out = propose_nodes(tracks, EVENTS)
     assert out == propose_nodes(aligned, once)
     assert [n.node_id for n in out] == ["p0", "p1"]
     centres = np.array([[n.x_m, n.y_m] for n in out])
     assert np.linalg.norm(centres[0]) < 6.0
     assert np.linalg.norm(centres[1] - [120.0, 0.0]) < 6.0
     # Without alignment (align_iterations 0) the round changes nothing.
-    still = propose_nodes(tracks, ProposalConfig(), MapBuildConfig(align_iterations=0))
+    still = propose_nodes(tracks, EVENTS, MapBuildConfig(align_iterations=0))
     assert still == first
 
 
@@ -178,14 +186,14 @@ def test_realign_round_fits_with_its_own_degree_cap() -> None:
     # the realign round aligns the passes with ProposalConfig.realign_max_degree, whatever
     # the map build's cap (a higher one moved the drive world's proposals, ProposalConfig).
     tracks = _offset_two_junction_tracks(np.random.default_rng(4), -100.0, 420.0, 150.0, 520.0)
-    once = dataclasses.replace(ProposalConfig(), realign_rounds=0)
+    once = dataclasses.replace(EVENTS, realign_rounds=0)
     first = NodeIndex.build(propose_nodes(tracks, once))
     assert len(first.nodes) == 2
     low, _ = align_passes(tracks, first, MapBuildConfig(max_degree=16))
     high, _ = align_passes(tracks, first, MapBuildConfig(max_degree=24))
     assert max(float(np.abs(a - b).max()) for a, b in zip(low, high, strict=True)) > 0.01
     for build in (MapBuildConfig(max_degree=16), MapBuildConfig(max_degree=24)):
-        assert propose_nodes(tracks, ProposalConfig(), build) == propose_nodes(low, once)
+        assert propose_nodes(tracks, EVENTS, build) == propose_nodes(low, once)
     with pytest.raises(ValueError):
         ProposalConfig(realign_max_degree=2)
 
@@ -193,11 +201,11 @@ def test_realign_round_fits_with_its_own_degree_cap() -> None:
 def test_centre_is_where_the_road_axes_meet() -> None:
     # Where the traffic parts is a few metres up the stem (the turns cut the corner); the
     # axes of the through road and of the stem meet at the origin.
-    unrefined = dataclasses.replace(ProposalConfig(), max_axis_shift_m=0.0)
+    unrefined = dataclasses.replace(EVENTS, max_axis_shift_m=0.0)
     refined_m, mode_m = [], []
     for seed in range(4):
         tracks = _t_junction_tracks(seed)
-        [node] = propose_nodes(tracks)
+        [node] = propose_nodes(tracks, EVENTS)
         [mode] = propose_nodes(tracks, unrefined)
         refined_m.append(math.hypot(node.x_m, node.y_m))
         mode_m.append(math.hypot(mode.x_m, mode.y_m))
@@ -208,7 +216,7 @@ def test_centre_is_where_the_road_axes_meet() -> None:
 def test_curved_road_without_junctions_gives_no_node() -> None:
     rng = np.random.default_rng(2)
     tracks = [_winding_road(reverse=i % 2 == 1, rng=rng) for i in range(24)]
-    assert propose_nodes(tracks) == []
+    assert propose_nodes(tracks, EVENTS) == []
 
 
 def test_dead_end_with_u_turns_gives_no_node() -> None:
@@ -220,12 +228,12 @@ def test_dead_end_with_u_turns_gives_no_node() -> None:
     back = _polyline(np.array([[300.0, 1.5], [0.0, 1.5]]), 0.5)
     xy = np.concatenate((there, turn, back))
     tracks = [xy + _gps_error(xy.shape[0], rng) for _ in range(12)]
-    assert propose_nodes(tracks) == []
+    assert propose_nodes(tracks, EVENTS) == []
 
 
 def test_deterministic_and_order_free_ids(crossroads_tracks: list[np.ndarray]) -> None:
-    a = propose_nodes(crossroads_tracks)
-    b = propose_nodes(list(crossroads_tracks))
+    a = propose_nodes(crossroads_tracks, EVENTS)
+    b = propose_nodes(list(crossroads_tracks), EVENTS)
     assert a == b
 
 
@@ -253,12 +261,16 @@ def test_config_validates() -> None:
         ProposalConfig(axis_prior_share=0.0)
     with pytest.raises(ValueError):
         ProposalConfig(realign_rounds=-1)
-    assert dataclasses.replace(ProposalConfig(), cluster_m=9.0).cluster_m == 9.0
+    assert dataclasses.replace(EVENTS, cluster_m=9.0).cluster_m == 9.0
 
 
 def test_empty_and_short_tracks() -> None:
-    assert propose_nodes([]) == []
-    assert propose_nodes([np.zeros((1, 2)), np.array([[0.0, 0.0], [5.0, 0.0]])]) == []
+    assert propose_nodes([], EVENTS) == []
+    assert propose_nodes([np.zeros((1, 2)), np.array([[0.0, 0.0], [5.0, 0.0]])], EVENTS) == []
+    for source in ("skeleton", "union"):
+        config = ProposalConfig(source=source)
+        assert propose_nodes([], config) == []
+        assert propose_nodes([np.zeros((1, 2)), np.array([[0.0, 0.0], [5.0, 0.0]])], config) == []
 
 
 # --------------------------------------------------------------------------- id matching
@@ -301,9 +313,9 @@ def test_fresh_ids_skip_previous_ones() -> None:
 
 
 def test_rebuild_on_shifted_tracks_keeps_ids(crossroads_tracks: list[np.ndarray]) -> None:
-    first = propose_nodes(crossroads_tracks)
+    first = propose_nodes(crossroads_tracks, EVENTS)
     moved = [t + np.array([3.0, -2.0]) for t in crossroads_tracks]
-    second = match_node_ids(first, propose_nodes(moved))
+    second = match_node_ids(first, propose_nodes(moved, EVENTS))
     assert [n.node_id for n in second] == [n.node_id for n in first]
 
 
@@ -336,19 +348,26 @@ def test_skeleton_source_finds_the_junction_and_the_road_ends() -> None:
     assert all(n.radius_m == ProposalConfig().skeleton_radius_m for n in out)
 
 
-def test_skeleton_split_puts_nodes_along_long_roads() -> None:
-    config = ProposalConfig(source="skeleton", skeleton_split_m=60.0)
-    out = propose_nodes(_t_junction_tracks(3), config)
+def test_waypoints_split_long_roads_away_from_the_nodes() -> None:
+    tracks = _t_junction_tracks(3)
+    nodes_ = propose_nodes(tracks, ProposalConfig(source="skeleton"))
+    out = waypoints(track_skeleton(tracks), nodes_, split_m=60.0, radius_m=15.0)
+    assert [w.node_id for w in out] == [f"w{i}" for i in range(len(out))]
     xy = np.array([[n.x_m, n.y_m] for n in out])
     on_stem = np.sort(xy[np.abs(xy[:, 0]) < 10.0, 1])
-    # The 200 m stem in parts of at most 60 m: its junction, end and three nodes between.
-    assert on_stem.size == 5
-    assert np.all(np.diff(on_stem) <= 60.0 + 12.0)
+    # The 200 m stem in 4 parts of 50 m: three waypoints between the junction and its end.
+    assert on_stem.size == 3
+    assert np.allclose(np.diff(on_stem), 50.0, atol=8.0)
+    for w in out:  # none overlaps a node's disc
+        assert all(
+            math.hypot(w.x_m - n.x_m, w.y_m - n.y_m) > w.radius_m + n.radius_m for n in nodes_
+        )
+    assert waypoints(track_skeleton(tracks), nodes_, split_m=0.0, radius_m=15.0) == []
 
 
 def test_union_adds_only_skeleton_nodes_away_from_the_event_nodes() -> None:
     tracks = _t_junction_tracks(3)
-    events = propose_nodes(tracks)
+    events = propose_nodes(tracks, EVENTS)
     union = propose_nodes(tracks, ProposalConfig(source="union"))
     assert union[: len(events)] == events
     added = union[len(events) :]
@@ -373,14 +392,16 @@ def _short_trips(seed: int, trip_m: float) -> list[np.ndarray]:
     return tracks
 
 
-def test_split_nodes_map_a_road_longer_than_every_trip() -> None:
+def test_waypoints_map_a_road_longer_than_every_trip() -> None:
     # A segment is fitted from passes that cross both of its nodes' rims; with nodes only at
     # the road's ends, no 300 m trip ever completes the 1 km road.
     tracks = _short_trips(5, trip_m=300.0)
+    nodes_ = propose_nodes(tracks, ProposalConfig(source="skeleton"))
+    lines = track_skeleton(tracks)
     built = {}
     for split in (0.0, 100.0):
-        nodes_ = propose_nodes(tracks, ProposalConfig(source="skeleton", skeleton_split_m=split))
-        road_map = build_map(tracks, NodeIndex.build(nodes_), MapBuildConfig())
+        between = waypoints(lines, nodes_, split_m=split, radius_m=15.0)
+        road_map = build_map(tracks, NodeIndex.build([*nodes_, *between]), MapBuildConfig())
         # Roads and the straight-on turns through the nodes between them: the drawn length.
         built[split] = sum(seg.length_m for seg in road_map.segments.values())
     assert built[0.0] < 100.0
