@@ -184,3 +184,32 @@ def test_inputs_are_checked(drives: list[AreaDrive], tmp_path: Path) -> None:
         AreaDrive("d", drives[0].track, labels_path=tmp_path / "labels.npz")
     with pytest.raises(ValueError, match="sample_dt_s"):
         AreaMapConfig(sample_dt_s=0.0)
+
+
+def _sparse_track(route: str, seed: int, every_s: float) -> Track:
+    """A logger's fixes every_s apart (10 m/s) along the route, 1 m noise."""
+    xy = drive(route, np.random.default_rng(seed), noise_m=1.0)[:: int(20 * every_s)]
+    lat, lon = FRAME.to_wgs84(xy[:, 0], xy[:, 1])
+    nan = np.full(len(xy), np.nan)
+    t_s = 1.7e9 + 1000.0 * seed + every_s * np.arange(len(xy), dtype=float)
+    return Track(t_s, lat, lon, nan, nan, nan, nan, "csv")
+
+
+def test_traces_with_fixes_10_s_apart_build_a_map(tmp_path: Path) -> None:
+    # At the annotation's 5 s gap every fix interval would be a dropout and no pass would be
+    # left; the gap scales with the trace's own interval instead.
+    drives = [AreaDrive(f"s{i}", _sparse_track(r, i, 10.0)) for i, r in enumerate(ROUTES)]
+    out = build_area_map(AreaMapConfig(), drives, _accepted(), AREA, tmp_path / "map")
+    stats = AreaMapResult.load(out).stats
+    assert stats["roads"] >= 8  # the four arms, both ways (in parts, between waypoints)
+    assert stats["road_km"] > 4 * ARM_M * 0.5 / 1000
+    strict = AreaMapConfig(max_gap_s=5.0)
+    with pytest.raises(AreaMapError, match="no road"):
+        build_area_map(strict, drives, _accepted(), AREA, tmp_path / "strict")
+
+
+def test_gap_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="gap_factor"):
+        AreaMapConfig(gap_factor=0.0)
+    with pytest.raises(ValueError, match="waypoint_split_m"):
+        AreaMapConfig(waypoint_split_m=-1.0)
