@@ -60,10 +60,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.map_world import MIN_TRAVERSALS, World, cached_gps_world, connected_truth, score
 from ml.roadmap.align import build_map, join_stats
+from ml.roadmap.build import AreaMapConfig
 from ml.roadmap.export import centreline_geojson
 from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
-from ml.roadmap.proposals import PROPOSAL_SOURCES, ProposalConfig, propose_nodes
+from ml.roadmap.proposals import (
+    PROPOSAL_SOURCES,
+    ProposalConfig,
+    propose_nodes,
+    track_skeleton,
+    waypoints,
+)
 
 FloatArray = npt.NDArray[np.float64]
 RECALL_M = 10.0  # issue 6: a proposal within 10 m of a true intersection
@@ -389,12 +396,17 @@ def scaled_tracks(tracks: list[FloatArray], target_km: float, seed: int) -> list
 
 
 def map_scores(
-    world: World, world_dir: Path, nodes: list[Intersection], tmp: Path
+    world: World, world_dir: Path, nodes: list[Intersection], tmp: Path, proposal: ProposalConfig
 ) -> dict[str, float]:
     config = MapBuildConfig()
-    road_map = build_map(world.gps_tracks_m, NodeIndex.build(nodes), config)
+    # As the product's build (ml.roadmap.build): the nodes plus waypoints along long roads.
+    area = AreaMapConfig(proposal=proposal)
+    lines = track_skeleton(world.gps_tracks_m, proposal)
+    between = waypoints(lines, nodes, area.waypoint_split_m, proposal.skeleton_radius_m)
+    use = [*nodes, *between]
+    road_map = build_map(world.gps_tracks_m, NodeIndex.build(use), config)
     cand = tmp / "cand.geojson"
-    cand.write_text(json.dumps(centreline_geojson(road_map, world.frame)))
+    cand.write_text(json.dumps(centreline_geojson(road_map, world.frame, use)))
     connected = connected_truth(world_dir, tmp / "truth.geojson")
     s = score(cand, world.centreline, world.gps_tracks_m, world.frame)
     c = score(cand, connected, world.gps_tracks_m, world.frame)
@@ -418,9 +430,9 @@ def main() -> int:
     ap.add_argument("--scale-km", type=float, default=350.0, help="timing run size (0: skip)")
     ap.add_argument("--no-score", action="store_true", help="skip build_map + GEO / TOPO")
     ap.add_argument("--source", choices=PROPOSAL_SOURCES, default=ProposalConfig().source)
-    ap.add_argument("--split-m", type=float, default=ProposalConfig().skeleton_split_m)
+    ap.add_argument("--skeleton-min-traces", type=int, default=ProposalConfig().skeleton_min_traces)
     a = ap.parse_args()
-    proposal = ProposalConfig(source=a.source, skeleton_split_m=a.split_m)
+    proposal = ProposalConfig(source=a.source, skeleton_min_traces=a.skeleton_min_traces)
     a.dir.mkdir(parents=True, exist_ok=True)
     world = cached_gps_world(a.gps_only, a.minutes, a.seed, a.dir)
     km = sum(float(np.hypot(*np.diff(t, axis=0).T).sum()) for t in world.gps_tracks_m) / 1e3
@@ -462,7 +474,7 @@ def main() -> int:
     if not a.no_score:
         with tempfile.TemporaryDirectory() as tmp:
             for name, nodes in (("true nodes", world.nodes), ("proposed", props)):
-                s = map_scores(world, a.dir, nodes, Path(tmp))
+                s = map_scores(world, a.dir, nodes, Path(tmp), proposal)
                 print(f"map on {name:<10}: {s['nodes']:.0f} nodes, {s['roads']:.0f} roads, "
                       f"{s['turns']:.0f} turns, gap max {s['gap_max_m']:.3f} m | "
                       f"GEO P/R/F1 {s['geo_p']:.3f}/{s['geo_r']:.3f}/{s['geo_f1']:.3f} "

@@ -338,7 +338,7 @@ def _build_into(
     pieces = _pieces(conf, drives, area, say)
     tracks = pieces.xy_m
     say(0.4, "proposing nodes")
-    lines = track_skeleton(tracks)
+    lines = track_skeleton(tracks, conf.proposal)
     proposed, next_number = _named_proposals(conf, nodes, tracks, lines)
     use, node_source = (
         (list(nodes.accepted), "accepted") if nodes.accepted else (proposed, "proposed")

@@ -62,7 +62,7 @@ from scipy.spatial import cKDTree
 from ml.roadmap.align import align_passes
 from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
-from ml.roadmap.skeleton import line_ends, skeleton_lines_m
+from ml.roadmap.skeleton import SkeletonConfig, line_ends, skeleton_lines_m
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -118,12 +118,21 @@ class ProposalConfig:
     source: str = "skeleton"
     skeleton_join_m: float = 6.0  # skeleton line ends this close are one place
     skeleton_radius_m: float = 15.0  # the disc of a skeleton node
+    # SkeletonConfig.min_traces of the proposals' skeleton: a road driven once is a road
+    # (bench/map_real.py, GEO / TOPO F1 at 2 -> 1: Chicago 0.673 / 0.605 -> 0.752 / 0.642,
+    # Berlin 1 Hz 0.769 / 0.723 -> 0.910 / 0.848, 0.1 Hz 0.677 / 0.579 -> 0.840 / 0.760,
+    # Helsinki 1 Hz 0.932 / 0.875 -> 0.955 / 0.932, grid 1 Hz 0.972 / 0.960 -> 0.978 / 0.972,
+    # grid 0.2 Hz 0.939 / 0.896 -> 0.930 / 0.914; worse only on Helsinki 0.2 Hz, 0.920 / 0.913
+    # -> 0.854 / 0.797, where single traces interpolated over 5 s add strays).
+    skeleton_min_traces: int = 1
 
     def __post_init__(self) -> None:
         if self.source not in PROPOSAL_SOURCES:
             raise ValueError(f"source must be one of {PROPOSAL_SOURCES}, got {self.source!r}")
         if not (self.skeleton_join_m > 0 and self.skeleton_radius_m > 0):
             raise ValueError("skeleton_join_m and skeleton_radius_m must be > 0")
+        if self.skeleton_min_traces < 1:
+            raise ValueError("skeleton_min_traces must be >= 1")
         positive = (
             self.step_m,
             self.tangent_m,
@@ -589,7 +598,7 @@ def propose_nodes(
     NodeIndex.build merges them, as it does for admin-given nodes.
     """
     if config.source != "events" and lines is None:
-        lines = track_skeleton(tracks_xy_m)
+        lines = track_skeleton(tracks_xy_m, config)
     if config.source == "skeleton":
         return _skeleton_nodes(lines or [], config)
     nodes = _event_nodes(tracks_xy_m, config, build)
@@ -616,12 +625,17 @@ def _event_nodes(
     return nodes
 
 
-def track_skeleton(tracks_xy_m: Sequence[FloatArray]) -> list[FloatArray]:
+def track_skeleton(
+    tracks_xy_m: Sequence[FloatArray], config: ProposalConfig = ProposalConfig()
+) -> list[FloatArray]:
     """The tracks' density skeleton lines (ml.roadmap.skeleton); none without a track."""
     tracks = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in tracks_xy_m]
     if not any(t.shape[0] >= 2 for t in tracks):
         return []
-    return skeleton_lines_m(tracks)
+    return skeleton_lines_m(
+        tracks,
+        SkeletonConfig(min_traces=config.skeleton_min_traces),
+    )
 
 
 def _skeleton_nodes(lines: Sequence[FloatArray], config: ProposalConfig) -> list[Intersection]:

@@ -190,7 +190,11 @@ def _build_map(
     ]
     area = AreaFrame("benchmark", frame, WHOLE_WORLD_M)
     known = AreaNodes(accepted=tuple(nodes), known=tuple(nodes), next_node_number=1)
-    build_dir = build_area_map(AreaMapConfig(build=config), annotated, known, area, out_dir / BUILD)
+    # The paper's map: segments between the given nodes only. The planned campaign drives
+    # every road end to end, so the build's waypoints (for trips shorter than a road) are not
+    # needed, and the benchmark tables stay measured on the map they were measured on.
+    conf = AreaMapConfig(build=config, waypoint_split_m=0.0)
+    build_dir = build_area_map(conf, annotated, known, area, out_dir / BUILD)
     shutil.copyfile(build_dir / MAP_JSON, out_dir / MAP)
     return AreaMapResult.load(build_dir)
 

@@ -261,6 +261,10 @@ def test_config_validates() -> None:
         ProposalConfig(axis_prior_share=0.0)
     with pytest.raises(ValueError):
         ProposalConfig(realign_rounds=-1)
+    with pytest.raises(ValueError, match="source"):
+        ProposalConfig(source="kde")
+    with pytest.raises(ValueError, match="skeleton_min_traces"):
+        ProposalConfig(skeleton_min_traces=0)
     assert dataclasses.replace(EVENTS, cluster_m=9.0).cluster_m == 9.0
 
 
