@@ -410,7 +410,9 @@ def _demo_route(base_url: str, key: str, area_id: str, doc: dict[str, Any]) -> s
     heading = (math.degrees(math.atan2(x1 - x0, y1 - y0)) + 360.0) % 360.0
     frame = LocalFrame(doc["frame"]["origin_lat_deg"], doc["frame"]["origin_lon_deg"])
     lat, lon = frame.to_wgs84(x0, y0)
-    for node in sorted(doc["nodes"], key=lambda n: -math.hypot(n["x_m"] - x0, n["y_m"] - y0)):
+    # A destination an admin named: the build's waypoints (ids w<k>) are no place to go to.
+    places = [n for n in doc["nodes"] if not str(n["id"]).startswith("w")]
+    for node in sorted(places, key=lambda n: -math.hypot(n["x_m"] - x0, n["y_m"] - y0)):
         resp = httpx.get(
             f"{base_url}/v1/areas/{area_id}/route",
             params={"from": f"{float(lat)},{float(lon)}", "heading": heading, "to": node["id"]},
