@@ -48,6 +48,7 @@ two carriageways, which no strands cross.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -673,7 +674,11 @@ def waypoints(
     if split_m <= 0 or not lines:
         return []
     xy = np.concatenate([_along(np.asarray(line), split_m) for line in lines])
-    return _away_from(list(nodes), _discs(xy, radius_m, "w"))
+    kept = _away_from(list(nodes), _discs(xy, radius_m, "w"))
+    # Numbered afresh past any node id of that form, so that no id is taken twice.
+    taken = {n.node_id for n in nodes}
+    ids = (f"w{k}" for k in itertools.count() if f"w{k}" not in taken)
+    return [Intersection(next(ids), w.x_m, w.y_m, w.radius_m) for w in kept]
 
 
 def _along(line: FloatArray, split_m: float) -> FloatArray:

@@ -367,6 +367,10 @@ def test_waypoints_split_long_roads_away_from_the_nodes() -> None:
             math.hypot(w.x_m - n.x_m, w.y_m - n.y_m) > w.radius_m + n.radius_m for n in nodes_
         )
     assert waypoints(track_skeleton(tracks), nodes_, split_m=0.0, radius_m=15.0) == []
+    # An admin's node may be called w0: the waypoints' ids never repeat one.
+    far = Intersection("w0", 5000.0, 5000.0, 10.0)
+    again = waypoints(track_skeleton(tracks), [*nodes_, far], split_m=60.0, radius_m=15.0)
+    assert [w.node_id for w in again] == [f"w{i}" for i in range(1, len(out) + 1)]
 
 
 def test_union_adds_only_skeleton_nodes_away_from_the_event_nodes() -> None:
