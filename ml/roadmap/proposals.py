@@ -119,21 +119,24 @@ class ProposalConfig:
     source: str = "skeleton"
     skeleton_join_m: float = 6.0  # skeleton line ends this close are one place
     skeleton_radius_m: float = 15.0  # the disc of a skeleton node
-    # SkeletonConfig.min_traces of the proposals' skeleton: a road driven once is a road
-    # (bench/map_real.py, GEO / TOPO F1 at 2 -> 1: Chicago 0.673 / 0.605 -> 0.752 / 0.642,
-    # Berlin 1 Hz 0.769 / 0.723 -> 0.910 / 0.848, 0.1 Hz 0.677 / 0.579 -> 0.840 / 0.760,
-    # Helsinki 1 Hz 0.932 / 0.875 -> 0.955 / 0.932, grid 1 Hz 0.972 / 0.960 -> 0.978 / 0.972,
-    # grid 0.2 Hz 0.939 / 0.896 -> 0.930 / 0.914; worse only on Helsinki 0.2 Hz, 0.920 / 0.913
-    # -> 0.854 / 0.797, where single traces interpolated over 5 s add strays).
+    # The proposals' skeleton keeps a road driven once (SkeletonConfig.min_traces 1) and
+    # closes with a 5-cell disc. bench/map_real.py, GEO / TOPO F1, 2 traces and 3 x 3 ->
+    # these: Chicago 0.673 / 0.605 -> 0.752 / 0.642, Berlin 1 Hz 0.769 / 0.723 -> 0.910 /
+    # 0.848, 0.1 Hz 0.677 / 0.579 -> 0.840 / 0.760, Helsinki 1 Hz 0.932 / 0.875 -> 0.955 /
+    # 0.932, grid 1 Hz 0.972 / 0.960 -> 0.978 / 0.972, grid 0.2 Hz 0.939 / 0.896 -> 0.930 /
+    # 0.914; worse only on Helsinki 0.2 Hz, 0.920 / 0.913 -> 0.854 / 0.797, where single
+    # traces interpolated over 5 s add strays. 1 trace with the 3 x 3 square: Chicago 0.727 /
+    # 0.600.
     skeleton_min_traces: int = 1
+    skeleton_close_cells: int = 5
 
     def __post_init__(self) -> None:
         if self.source not in PROPOSAL_SOURCES:
             raise ValueError(f"source must be one of {PROPOSAL_SOURCES}, got {self.source!r}")
         if not (self.skeleton_join_m > 0 and self.skeleton_radius_m > 0):
             raise ValueError("skeleton_join_m and skeleton_radius_m must be > 0")
-        if self.skeleton_min_traces < 1:
-            raise ValueError("skeleton_min_traces must be >= 1")
+        if self.skeleton_min_traces < 1 or self.skeleton_close_cells < 3:
+            raise ValueError("skeleton_min_traces must be >= 1 and skeleton_close_cells >= 3")
         positive = (
             self.step_m,
             self.tangent_m,
@@ -635,7 +638,9 @@ def track_skeleton(
         return []
     return skeleton_lines_m(
         tracks,
-        SkeletonConfig(min_traces=config.skeleton_min_traces),
+        SkeletonConfig(
+            min_traces=config.skeleton_min_traces, close_cells=config.skeleton_close_cells
+        ),
     )
 
 

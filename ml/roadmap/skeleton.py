@@ -40,12 +40,15 @@ class SkeletonConfig:
     spur_m: float = 25.0  # dead-end chains shorter than this off a junction are thinning hair
     min_component_m: float = 50.0
     simplify_m: float = 1.0
+    # The closing's kernel, in cells: 3 is the floor's 3 x 3 square (one-cell holes), wider a
+    # disc that fills wider gaps between kept cells before thinning.
+    close_cells: int = 3
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "max_join_m", "spur_m", "min_component_m"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"SkeletonConfig.{name} must be positive")
-        if self.min_traces < 1 or self.simplify_m < 0:
+        if self.min_traces < 1 or self.simplify_m < 0 or self.close_cells < 3:
             raise ValueError(f"invalid SkeletonConfig {self}")
 
 
@@ -223,13 +226,15 @@ def skeleton_lines_m(
     """The density skeleton map of the traces: (K_i, 2) polylines in the traces' metres."""
     config = config or SkeletonConfig()
     density, raster = trace_density(traces_xy_m, config)
-    # One-cell holes between a road's traces would thin into rings: close them first.
+    # Holes between a road's traces would thin into rings: close them first.
+    width = config.close_cells
+    kernel = (
+        np.ones((3, 3), np.uint8)
+        if width == 3
+        else cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (width, width))
+    )
     mask = np.asarray(
-        cv2.morphologyEx(
-            (density >= config.min_traces).astype(np.uint8),
-            cv2.MORPH_CLOSE,
-            np.ones((3, 3), np.uint8),
-        ),
+        cv2.morphologyEx((density >= config.min_traces).astype(np.uint8), cv2.MORPH_CLOSE, kernel),
         dtype=np.uint8,
     )
     _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)

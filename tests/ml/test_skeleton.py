@@ -68,5 +68,20 @@ def test_config_is_checked() -> None:
         SkeletonConfig(cell_m=0.0)
     with pytest.raises(ValueError):
         SkeletonConfig(min_traces=0)
+    with pytest.raises(ValueError):
+        SkeletonConfig(close_cells=2)
     with pytest.raises(ValueError, match="two fixes"):
         skeleton_lines_m([np.zeros((1, 2))])
+
+
+def test_a_road_driven_once_is_kept_at_min_traces_1() -> None:
+    # One noisy trace along a 400 m road: the floor (2 traces) draws nothing; the proposals'
+    # skeleton (ml.roadmap.proposals: 1 trace, a 5-cell disc closing) draws one line.
+    rng = np.random.default_rng(4)
+    x = np.arange(0.0, 400.0, 1.0)
+    trace = np.stack((x, 3.0 * np.sin(x / 40.0)), axis=1) + rng.normal(0.0, 1.5, (x.size, 2))
+    assert skeleton_lines_m([trace]) == []
+    once = skeleton_lines_m([trace], SkeletonConfig(min_traces=1, close_cells=5))
+    assert len(once) == 1
+    length = float(np.sum(np.hypot(*np.diff(once[0], axis=0).T)))
+    assert 360.0 < length < 440.0
