@@ -8,7 +8,9 @@ temp name and renamed; a rerun for the same inputs and config returns at once.
 
 Node ids: proposals near a node the area already knows keep its id; the others are named
 `n<k>` from `AreaNodes.next_node_number` up, so the caller's counter of ids handed out moves
-to `AreaMapResult.next_node_number` (an id is never reused for another place).
+to `AreaMapResult.next_node_number` (an id is never reused for another place). The map
+also holds the build's waypoints (`w<k>`, AreaMapConfig.waypoint_split_m): degree-2 nodes
+along long roads, which are not the area's nodes and are not proposed.
 """
 
 from __future__ import annotations

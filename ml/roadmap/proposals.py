@@ -1,10 +1,22 @@
-"""Intersections (map nodes) proposed from GPS tracks, issue 6: where traces branch and merge.
+"""Intersections (map nodes) proposed from GPS tracks (issues 6 and 18).
 
 The paper's map build takes "the geolocation of the nodes centers and their radius" as given
-(§ Analytical Map Representation). Here they are found in the tracks themselves: a node is a
-place where passes that shared a road part (a branch) or passes from different roads join (a
-merge). A bend is neither (every pass follows it), nor is a track end or a dead end where
-everybody turns round, so none of them is proposed.
+(§ Analytical Map Representation). Here they are found in the tracks themselves, by one of
+two methods (ProposalConfig.source):
+
+- ``skeleton`` (the default, issue 18): where the lines of the tracks' density skeleton
+  (ml.roadmap.skeleton) meet or stop: junctions and dead ends. It finds junctions every pass
+  drives straight through and the ends of roads, which the map build needs (it fits a road
+  only between two nodes). On every data set of bench/map_real.py it beats the events
+  method, most on short trips and real GPS (Chicago GEO / TOPO F1 0.545 / 0.578 -> 0.752 /
+  0.667, Helsinki 1 Hz 0.381 / 0.270 -> 0.955 / 0.937, with the build's waypoints,
+  ml.roadmap.build);
+- ``events`` (issue 6), below: where traces branch and merge; ``union`` adds the skeleton's
+  nodes away from the events' ones.
+
+The events method: a node is a place where passes that shared a road part (a branch) or
+passes from different roads join (a merge). A bend is neither (every pass follows it), nor is
+a track end or a dead end where everybody turns round, so none of them is proposed.
 
 Method, all vectorised over samples:
 
