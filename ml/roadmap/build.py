@@ -81,7 +81,8 @@ class AreaMapConfig:
     # map's nodes (proposed or accepted; ml.roadmap.proposals.waypoints); 0: none. Simulated
     # trips of ~0.8 km (bench/map_real.py), GEO / TOPO F1 at 0 / 100 / 150 / 200 m: Helsinki
     # 1 Hz 0.58 / 0.47, 0.92 / 0.82, 0.93 / 0.87, 0.93 / 0.89; grid 0.95 / 0.91, 0.98 / 0.96,
-    # -, 0.97 / 0.96. 150 m chosen there, Berlin and Chicago then measured once.
+    # -, 0.97 / 0.96 (with the 2-trace skeleton of the time). 150 m chosen there, Berlin
+    # and Chicago then measured once.
     waypoint_split_m: float = 150.0
     # On proposed nodes (no admin list), nodes are also added where a road driven once or
     # twice leaves a confirmed one (ml.roadmap.evidence.branch_points), unless build.branch
