@@ -90,29 +90,34 @@ def trace_density(
     traces_xy_m: Sequence[FloatArray], config: SkeletonConfig
 ) -> tuple[npt.NDArray[np.int32], Raster]:
     """Per cell, the number of distinct traces within one cell of it."""
-    pieces = [
-        (k, p)
-        for k, xy in enumerate(traces_xy_m)
+    per_trace = [
+        np.concatenate(parts)
+        for xy in traces_xy_m
         if len(xy) >= 2
-        for p in _densify(np.asarray(xy, dtype=np.float64), config.cell_m / 2, config.max_join_m)
+        and (
+            parts := _densify(
+                np.asarray(xy, dtype=np.float64), config.cell_m / 2, config.max_join_m
+            )
+        )
     ]
-    if not pieces:
+    if not per_trace:
         raise ValueError("no trace has two fixes to draw a road with")
-    allxy = np.concatenate([p for _, p in pieces])
+    allxy = np.concatenate(per_trace)
     lo = allxy.min(axis=0) - 3 * config.cell_m
     hi = allxy.max(axis=0) + 3 * config.cell_m
     shape = (int((hi[1] - lo[1]) // config.cell_m) + 1, int((hi[0] - lo[0]) // config.cell_m) + 1)
     raster = Raster((float(lo[0]), float(lo[1])), config.cell_m, shape)
-    offsets = np.array([(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)], dtype=np.int64)
-    keys: list[IntArray] = []
-    for k, p in pieces:
+    # Flat offsets of a cell's 3 x 3 neighbourhood (the raster has a 3-cell margin).
+    offsets = np.array([di * shape[1] + dj for di in (-1, 0, 1) for dj in (-1, 0, 1)])
+    counted: list[IntArray] = []
+    for p in per_trace:
         ij = np.floor((p[:, ::-1] - lo[::-1]) / config.cell_m).astype(np.int64)
-        cells = (ij[:, None, :] + offsets[None, :, :]).reshape(-1, 2)
-        flat = cells[:, 0] * shape[1] + cells[:, 1]
-        keys.append(np.unique(flat) + np.int64(k) * shape[0] * shape[1])
-    per_trace = np.unique(np.concatenate(keys)) % (shape[0] * shape[1])
-    density = np.bincount(per_trace, minlength=shape[0] * shape[1]).astype(np.int32)
-    return density.reshape(shape), raster
+        # A trace's own cells first (a car waiting at a light fills one cell many times),
+        # then their neighbourhoods, each cell once per trace.
+        own = np.unique(ij[:, 0] * shape[1] + ij[:, 1])
+        counted.append(np.unique((own[:, None] + offsets[None, :]).ravel()))
+    density = np.bincount(np.concatenate(counted), minlength=shape[0] * shape[1])
+    return density.astype(np.int32).reshape(shape), raster
 
 
 # --------------------------------------------------------------------------- thinning
