@@ -25,9 +25,10 @@ roads the traces drive, in the data set's metric frame. Build time is the builde
 
 Writes bench/results/map_real.json (per data set and builder: geo_f1, topo_f1, their P and R,
 build_s) and bench/results/map_real.md. Simulated traces are cached under var/map_real/.
-Time: 12-27 min wall on the 2 shared cores under the other sessions' load (18 min at 05:50
-UTC), of which the builds took 305-382 CPU s (Chicago's two navloc builds ~280 of them);
---quick is a few minutes.
+Time: 12-27 min wall on the 2 shared cores under the other sessions' load (about 15 min at
+11:11 UTC on 2026-12-22), of which the builds took 261 CPU s (Chicago's two navloc builds 192
+of them); --quick is a few minutes. ``--source events`` measures the branch-and-merge
+proposer instead of the default skeleton one.
 """
 
 from __future__ import annotations
