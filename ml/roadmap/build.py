@@ -353,7 +353,8 @@ def _build_into(
             next_number,
         )
     # The build's own: in the map, not among the area's nodes or proposals.
-    between = waypoints(lines, use, conf.waypoint_split_m, conf.proposal.skeleton_radius_m)
+    split, proposal = conf.waypoint_split_m, conf.proposal
+    between = waypoints(lines, use, split, proposal.skeleton_radius_m, proposal.skeleton_join_m)
     say(0.5, f"fitting segments between {len(use)} nodes and {len(between)} waypoints")
     use = use + between
     build = conf.build

@@ -75,7 +75,7 @@ from scipy.spatial import cKDTree
 from ml.roadmap.align import align_passes
 from ml.roadmap.fit import MapBuildConfig
 from ml.roadmap.graph import Intersection, NodeIndex
-from ml.roadmap.skeleton import SkeletonConfig, line_ends, skeleton_lines_m
+from ml.roadmap.skeleton import SkeletonConfig, joined_lines, line_ends, skeleton_lines_m
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -678,10 +678,15 @@ def _discs(xy: FloatArray, radius_m: float, prefix: str) -> list[Intersection]:
 
 
 def waypoints(
-    lines: Sequence[FloatArray], nodes: Sequence[Intersection], split_m: float, radius_m: float
+    lines: Sequence[FloatArray],
+    nodes: Sequence[Intersection],
+    split_m: float,
+    radius_m: float,
+    join_m: float = 6.0,
 ) -> list[Intersection]:
-    """Degree-2 nodes w0, w1, ... along the skeleton lines, splitting each into equal parts
-    no longer than split_m, except where a disc would overlap one of `nodes`.
+    """Degree-2 nodes w0, w1, ... along the skeleton's roads (its lines joined where two
+    meet, join_m), splitting each into equal parts no longer than split_m, except where a disc
+    would overlap one of `nodes`.
 
     A segment is fitted from the passes that cross both of its nodes' rims, so a road longer
     than the trips driving it is never drawn between its junctions alone (a trip that starts
@@ -690,7 +695,8 @@ def waypoints(
     """
     if split_m <= 0 or not lines:
         return []
-    xy = np.concatenate([_along(np.asarray(line), split_m) for line in lines])
+    roads = joined_lines(lines, join_m)  # a road runs on through a place two lines meet
+    xy = np.concatenate([_along(np.asarray(road), split_m) for road in roads])
     kept = _away_from(list(nodes), _discs(xy, radius_m, "w"))
     # Numbered afresh past any node id of that form, so that no id is taken twice.
     taken = {n.node_id for n in nodes}

@@ -282,17 +282,56 @@ def _drop_small_components(lines: list[FloatArray], min_m: float) -> list[FloatA
     return [line for i, line in enumerate(lines) if total[find(i)] >= min_m]
 
 
+def _end_places(lines: Sequence[FloatArray], join_m: float) -> tuple[FloatArray, IntArray]:
+    """Every line's two ends (2 i, 2 i + 1: line i's first and last point) and the place each
+    belongs to: ends closer than join_m, single linkage."""
+    ends = np.array([p for line in lines for p in (line[0], line[-1])], dtype=np.float64)
+    pairs = cKDTree(ends).query_pairs(join_m, output_type="ndarray")
+    n = len(ends)
+    adjacency = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(adjacency, directed=False)
+    return ends, label.astype(np.int64)
+
+
 def line_ends(lines: Sequence[FloatArray], join_m: float) -> tuple[FloatArray, IntArray]:
     """Where the skeleton's lines meet or stop: (K, 2) places and the number of line ends at
     each. Ends closer than join_m (single linkage) are one place: thinning leaves a junction
     as a few pixels, so its chains end a cell or two apart. A loop's two ends both count."""
     if not lines:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-    ends = np.array([p for line in lines for p in (line[0], line[-1])], dtype=np.float64)
-    pairs = cKDTree(ends).query_pairs(join_m, output_type="ndarray")
-    n = len(ends)
-    adjacency = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    k, label = connected_components(adjacency, directed=False)
+    ends, label = _end_places(lines, join_m)
+    k = int(label.max()) + 1
     count = np.bincount(label, minlength=k)
     centre = np.stack([np.bincount(label, ends[:, c], minlength=k) for c in range(2)], axis=1)
     return centre / count[:, None], count.astype(np.int64)
+
+
+def joined_lines(lines: Sequence[FloatArray], join_m: float) -> list[FloatArray]:
+    """The lines chained end to end where exactly two ends meet (a place one line goes on
+    through, such as a junction whose spur was pruned), so each is a road from a junction or
+    dead end to the next (or a loop)."""
+    if not lines:
+        return []
+    _, label = _end_places(lines, join_m)
+    partner = np.full(label.size, -1, dtype=np.int64)
+    for place in np.flatnonzero(np.bincount(label) == 2):
+        a, b = np.flatnonzero(label == place)
+        partner[a], partner[b] = b, a
+    done = np.zeros(len(lines), dtype=bool)
+    out: list[FloatArray] = []
+    # Open chains start at an end that joins nothing; what is left after them are loops.
+    starts = [e for e in range(label.size) if partner[e] < 0] + list(range(label.size))
+    for start in starts:
+        if done[start // 2]:
+            continue
+        parts, end = [], start
+        while not done[end // 2]:
+            i, side = divmod(end, 2)
+            done[i] = True
+            parts.append(lines[i] if side == 0 else lines[i][::-1])
+            nxt = partner[2 * i + 1 - side]  # the end this line leaves by, and what it meets
+            if nxt < 0:
+                break
+            end = int(nxt)
+        out.append(np.concatenate([parts[0], *(q[1:] for q in parts[1:])]))
+    return out

@@ -9,6 +9,7 @@ from ml.roadmap.score import RoadGraph, ScoreConfig, score_map
 from ml.roadmap.skeleton import (
     SkeletonConfig,
     _chains,
+    joined_lines,
     pixel_graph,
     skeleton_lines_m,
     trace_density,
@@ -85,3 +86,26 @@ def test_a_road_driven_once_is_kept_at_min_traces_1() -> None:
     assert len(once) == 1
     length = float(np.sum(np.hypot(*np.diff(once[0], axis=0).T)))
     assert 360.0 < length < 440.0
+
+
+def test_lines_are_joined_where_two_meet_not_at_junctions() -> None:
+    # A road of three lines with joints at x = 100 and 200 (the second drawn backwards), a
+    # branch at x = 300 where it meets two more lines, and a separate loop of two lines.
+    road = [
+        np.array([[0.0, 0.0], [100.0, 0.0]]),
+        np.array([[200.0, 0.0], [101.0, 0.0]]),
+        np.array([[201.0, 1.0], [300.0, 0.0]]),
+        np.array([[300.0, 2.0], [400.0, 0.0]]),
+        np.array([[301.0, 0.0], [300.0, 100.0]]),
+    ]
+    loop = [
+        np.array([[1000.0, 0.0], [1100.0, 0.0], [1100.0, 100.0]]),
+        np.array([[1100.0, 101.0], [1000.0, 100.0], [1000.0, 1.0]]),
+    ]
+    out = joined_lines([*road, *loop], join_m=6.0)
+    lengths = sorted(round(float(np.sum(np.hypot(*np.diff(c, axis=0).T)))) for c in out)
+    # 0 -> 300 in one piece; the two branches at 300 stay apart; the loop is one chain.
+    assert lengths == [100, 100, 300, 399]  # a joint's two ends are one point
+    main = next(c for c in out if c[:, 0].min() < 1.0)
+    assert np.all(np.diff(main[:, 0]) >= 0)  # chained in one direction, the backward line turned
+    assert joined_lines([], join_m=6.0) == []

@@ -428,3 +428,12 @@ def test_segment_between_all_but_touching_discs_is_fitted() -> None:
     road_map = build_map(tracks, NodeIndex.build(discs), MapBuildConfig())
     (road,) = road_map.roads()
     assert road_map.segments[road].length_m < 3.0
+
+
+def test_waypoints_split_a_road_made_of_several_lines() -> None:
+    # Two 100 m lines meeting at a joint (a pruned spur's junction): one 200 m road between
+    # its end nodes, so split at 150 m it gets one waypoint, halfway.
+    lines = [np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[101.0, 0.0], [200.0, 0.0]])]
+    ends = [Intersection("a", 0.0, 0.0, 15.0), Intersection("b", 200.0, 0.0, 15.0)]
+    [w] = waypoints(lines, ends, split_m=150.0, radius_m=15.0)
+    assert abs(w.x_m - 100.0) < 2.0 and abs(w.y_m) < 1e-9
