@@ -8,8 +8,8 @@ two methods (ProposalConfig.source):
   (ml.roadmap.skeleton) meet or stop: junctions and dead ends. It finds junctions every pass
   drives straight through and the ends of roads, which the map build needs (it fits a road
   only between two nodes). On every data set of bench/map_real.py it beats the events
-  method, most on short trips and real GPS (Chicago GEO / TOPO F1 0.545 / 0.578 -> 0.752 /
-  0.667, Helsinki 1 Hz 0.381 / 0.270 -> 0.955 / 0.937, with the build's waypoints,
+  method, most on short trips and real GPS (Chicago GEO / TOPO F1 0.545 / 0.578 -> 0.754 /
+  0.671, Helsinki 1 Hz 0.381 / 0.270 -> 0.935 / 0.912, with the build's waypoints,
   ml.roadmap.build);
 - ``events`` (issue 6), below: where traces branch and merge; ``union`` adds the skeleton's
   nodes away from the events' ones.
