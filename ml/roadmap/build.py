@@ -341,7 +341,9 @@ def _build_into(
     pieces = _pieces(conf, drives, area, say)
     tracks = pieces.xy_m
     say(0.4, "proposing nodes")
-    lines = track_skeleton(tracks, conf.proposal)
+    # The skeleton serves the skeleton proposals and the waypoints; neither may want it.
+    needs_lines = conf.proposal.source != "events" or conf.waypoint_split_m > 0
+    lines = track_skeleton(tracks, conf.proposal) if needs_lines else []
     proposed, next_number = _named_proposals(conf, nodes, tracks, lines)
     use, node_source = (
         (list(nodes.accepted), "accepted") if nodes.accepted else (proposed, "proposed")

@@ -9,7 +9,6 @@ the map: it may be forbidden) and makes a route continue from the road the car i
 from __future__ import annotations
 
 import math
-from collections import Counter
 from dataclasses import dataclass
 from typing import Literal
 
@@ -115,10 +114,10 @@ def plan_route(
     instructions = []
     dist = max(lengths[0] - arc, 0.0)
     # A driver is told what to do where there is a choice: a node whose incoming road has one
-    # way on (a waypoint of the map build, a bend) gets no instruction.
-    ways_on = Counter(t.in_road for t in road_map.turns())
+    # way on (a waypoint of the map build, a bend) gets no instruction. A road's successors
+    # in the routing graph are the turns leaving it.
     for seg_id, length in zip(path[1:], lengths[1:], strict=True):
-        if isinstance(seg_id, TurnId) and ways_on[seg_id.in_road] > 1:
+        if isinstance(seg_id, TurnId) and graph.out_degree(seg_id.in_road) > 1:
             maneuver, angle = classify_turn(seg_id, road_map, config)
             instructions.append(Instruction(seg_id.node, maneuver, math.degrees(angle), dist))
         dist += length
