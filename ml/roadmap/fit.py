@@ -215,16 +215,15 @@ def _grazing(roads: list[Traversal], nodes: NodeIndex, graze_m: float) -> BoolAr
     """Which road passes come within graze_m of the rim of a node they do not join."""
     if not roads:
         return np.zeros(0, dtype=bool)
-    # One rim query over every pass's samples; of the three nearest rims at a sample, at
-    # least one is not of the two nodes the pass joins.
-    idx, gap = nodes.nearest_rims(np.concatenate([p.xy_m for p in roads]), 3)
+    # One query over every pass's samples: the rims within graze_m of each.
+    idx, _ = nodes.rims_within(np.concatenate([p.xy_m for p in roads]), graze_m)
     position = {node_id: k for k, node_id in enumerate(nodes.ids())}
     ends = np.array(
         [[position.get(p.node_before, -1), position.get(p.node_after, -1)] for p in roads]
     )
     owner = np.repeat(np.arange(len(roads)), [p.xy_m.shape[0] for p in roads])
     joined = (idx == ends[owner, :1]) | (idx == ends[owner, 1:])
-    close = np.any((gap < graze_m) & ~joined, axis=1)
+    close = np.any((idx >= 0) & ~joined, axis=1)
     return np.bincount(owner, close, minlength=len(roads)) > 0
 
 

@@ -15,7 +15,7 @@ multiple segments, each defined by a distinct combination of the two connected p
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
@@ -126,10 +126,12 @@ class NodeIndex:
     """Vectorised point-in-node lookup over merged, non-overlapping discs."""
 
     nodes: tuple[Intersection, ...]
+    _grids: dict[float, _RimGrid] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.nodes:
             raise ValueError("NodeIndex needs at least one node")
+        object.__setattr__(self, "_grids", {})  # reach_m -> _RimGrid, built when first asked
 
     @classmethod
     def build(cls, nodes: list[Intersection]) -> NodeIndex:
@@ -188,6 +190,42 @@ class NodeIndex:
             idx[unsure], gap[unsure] = best, np.take_along_axis(every, best, 1)
         return idx, gap
 
+    def rims_within(self, xy_m: FloatArray, reach_m: float) -> tuple[IntArray, FloatArray]:
+        """(N, 2) points -> every node whose rim lies closer than reach_m beyond it (inside
+        counts: |p - c| - r < reach_m), nearest rim first, (N, C) indices padded with -1 and
+        (N, C) distances beyond the rims padded with inf; C is the most any grid cell holds.
+
+        What bucketing asks of every sample (which disc holds it, which rims it grazes), on a
+        grid of candidate discs: a k-nearest tree query per sample was most of a city's
+        build (Chicago: 44 of 162 s).
+        """
+        p = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        grid = self._grid(float(reach_m))
+        width = grid.candidates.shape[1]
+        idx, gap = np.full((p.shape[0], width), -1), np.full((p.shape[0], width), np.inf)
+        for lo in range(0, p.shape[0], _RIM_BLOCK):
+            block = slice(lo, lo + _RIM_BLOCK)
+            idx[block], gap[block] = self._grid_rims(grid, p[block], float(reach_m))
+        return idx, gap
+
+    def _grid(self, reach_m: float) -> _RimGrid:
+        grid = self._grids.get(reach_m)
+        if grid is None:
+            grid = self._grids[reach_m] = _RimGrid.build(self.centres_m, self.radii_m, reach_m)
+        return grid
+
+    def _grid_rims(
+        self, grid: _RimGrid, p: FloatArray, reach_m: float
+    ) -> tuple[IntArray, FloatArray]:
+        cand = grid.candidates_at(p)
+        safe = np.maximum(cand, 0)
+        gap = np.linalg.norm(p[:, None] - self.centres_m[safe], axis=2) - self.radii_m[safe]
+        gap[(cand < 0) | (gap >= reach_m)] = np.inf
+        order = np.argsort(gap, axis=1, kind="stable")
+        gap = np.take_along_axis(gap, order, 1)
+        cand = np.where(np.isfinite(gap), np.take_along_axis(cand, order, 1), -1)
+        return cand, gap
+
     def signed_depth_m(self, xy_m: FloatArray) -> tuple[IntArray, FloatArray]:
         """(N, 2) points -> nearest-boundary node index (N,) and distance beyond its rim (N,).
 
@@ -197,6 +235,53 @@ class NodeIndex:
         return idx[:, 0], gap[:, 0]
 
     def membership(self, xy_m: FloatArray) -> IntArray:
-        """(N, 2) points -> index of the node containing each, -1 outside every node."""
-        k, depth = self.signed_depth_m(xy_m)
-        return np.where(depth < 0, k, -1).astype(np.int64)
+        """(N, 2) points -> index of the node containing each, -1 outside every node (of
+        overlapping discs, the one whose rim is farthest out: signed_depth_m's)."""
+        idx, _ = self.rims_within(xy_m, 0.0)
+        return idx[:, 0].astype(np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class _RimGrid:
+    """Square cells, each with the discs (grown by a reach) that touch it; -1 pads rows."""
+
+    origin_m: FloatArray  # (2,) the lower-left corner of cell (0, 0)
+    cell_m: float
+    n_rows: int  # cells along y: key = col * n_rows + row
+    keys: IntArray  # (M,) sorted keys of the cells some disc touches
+    candidates: IntArray  # (M, C)
+
+    @classmethod
+    def build(cls, centres_m: FloatArray, radii_m: FloatArray, reach_m: float) -> _RimGrid:
+        grown = radii_m + reach_m
+        # Cells about a typical grown disc across: a few candidates per cell, a few cells
+        # per disc (a rare big disc covers many cells and costs only its own build time).
+        cell = max(2.0 * float(np.median(grown)), 1.0)
+        origin = centres_m.min(axis=0) - grown.max() - cell
+        lo = np.floor((centres_m - grown[:, None] - origin) / cell).astype(np.int64)
+        hi = np.floor((centres_m + grown[:, None] - origin) / cell).astype(np.int64)
+        n_rows = int(hi[:, 1].max()) + 2
+        pairs = [
+            (c * n_rows + r, i)
+            for i in range(len(radii_m))
+            for c in range(lo[i, 0], hi[i, 0] + 1)
+            for r in range(lo[i, 1], hi[i, 1] + 1)
+        ]
+        key = np.array([k for k, _ in pairs], dtype=np.int64)
+        node = np.array([i for _, i in pairs], dtype=np.int64)
+        order = np.lexsort((node, key))
+        key, node = key[order], node[order]
+        keys, start, count = np.unique(key, return_index=True, return_counts=True)
+        candidates = np.full((keys.size, int(count.max())), -1, dtype=np.int64)
+        slot = np.arange(key.size) - np.repeat(start, count)
+        candidates[np.repeat(np.arange(keys.size), count), slot] = node
+        return cls(origin, cell, n_rows, keys, candidates)
+
+    def candidates_at(self, p: FloatArray) -> IntArray:
+        """(N, 2) points -> (N, C) candidate discs of each point's cell."""
+        cell = np.floor((p - self.origin_m) / self.cell_m)
+        ok = np.isfinite(cell).all(axis=1) & (cell >= 0).all(axis=1) & (cell[:, 1] < self.n_rows)
+        key = np.where(ok, cell[:, 0] * self.n_rows + cell[:, 1], -1).astype(np.int64)
+        pos = np.clip(np.searchsorted(self.keys, key), 0, self.keys.size - 1)
+        found = ok & (self.keys[pos] == key)
+        return np.where(found[:, None], self.candidates[pos], -1)

@@ -77,6 +77,17 @@ def test_nearest_rims_match_the_full_distance_table() -> None:
     assert idx.nearest_rims(points[:0], 3)[0].shape == (0, 3)
     two = NodeIndex(idx.nodes[:2])  # fewer nodes than asked for: all of them
     assert two.nearest_rims(points[:5], 3)[0].shape == (5, 2)
+    # The grid query bucketing uses: inside, and every rim within a reach, as the table says.
+    member = idx.membership(points)
+    np.testing.assert_array_equal(member, np.where(depth < 0, want[:, 0], -1))
+    near, gap = idx.rims_within(points, 5.0)
+    for i in range(0, len(points), 37):
+        close = np.flatnonzero(table[i] < 5.0)
+        np.testing.assert_array_equal(near[i][near[i] >= 0], close[np.argsort(table[i, close])])
+        np.testing.assert_allclose(gap[i][near[i] >= 0], np.sort(table[i, close]), atol=1e-9)
+    assert (idx.rims_within(points, 5.0)[0] >= 0).sum() == (table < 5.0).sum()
+    far = np.array([[1e7, 1e7], [-1e7, 0.0], [np.nan, 0.0]])
+    assert (idx.membership(far) == -1).all()
 
 
 # --------------------------------------------------------------------------- buckets
