@@ -39,7 +39,7 @@ import numpy as np
 import numpy.typing as npt
 import shapely
 from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra, maximum_bipartite_matching
+from scipy.sparse.csgraph import connected_components, dijkstra, maximum_flow
 from scipy.spatial import cKDTree
 
 FloatArray = npt.NDArray[np.float64]
@@ -331,7 +331,11 @@ def match_one_to_one(a_xy_m: FloatArray, b_xy_m: FloatArray, max_dist_m: float) 
     """A maximum matching of points a to points b closer than max_dist_m.
 
     Returns (len(a),) the b index matched to each a, -1 where none. Every pair within the
-    distance is an edge of the bipartite graph, so the matching is exact (Hopcroft-Karp).
+    distance is an edge of the bipartite graph, so the matching is exact: a unit-capacity
+    maximum flow, source -> a -> b -> sink (Dinic). Not scipy's maximum_bipartite_matching:
+    its Hopcroft-Karp search takes exponential time on ladders (scipy issue 26147), which is
+    what two maps of the same roads make (a map scored against a rebuild of itself ran for
+    minutes instead of a second).
     """
     none = np.full(len(a_xy_m), -1, dtype=np.int64)
     if len(a_xy_m) == 0 or len(b_xy_m) == 0:
@@ -341,14 +345,18 @@ def match_one_to_one(a_xy_m: FloatArray, b_xy_m: FloatArray, max_dist_m: float) 
     )
     if len(pairs) == 0:
         return none
-    # Distances as data would drop exactly coincident pairs (a zero is no edge): ones instead.
+    n_a, n_b = len(a_xy_m), len(b_xy_m)
+    source, sink = 0, n_a + n_b + 1
+    a_node, b_node = np.arange(1, n_a + 1), np.arange(n_a + 1, n_a + n_b + 1)
+    rows = np.concatenate((np.zeros(n_a, np.int64), 1 + pairs["i"], b_node))
+    cols = np.concatenate((a_node, n_a + 1 + pairs["j"], np.full(n_b, sink)))
     graph = csr_matrix(
-        (np.ones(len(pairs)), (pairs["i"], pairs["j"])), shape=(len(a_xy_m), len(b_xy_m))
+        (np.ones(rows.size, dtype=np.int32), (rows, cols)), shape=(sink + 1, sink + 1)
     )
-    matched: IntArray = np.asarray(
-        maximum_bipartite_matching(graph, perm_type="column"), dtype=np.int64
-    )
-    return matched
+    flow = maximum_flow(graph, source, sink, method="dinic").flow.tocoo()
+    used = (flow.data > 0) & (flow.row >= 1) & (flow.row <= n_a) & (flow.col > n_a)
+    none[flow.row[used] - 1] = flow.col[used] - n_a - 1
+    return none
 
 
 @dataclass(frozen=True)

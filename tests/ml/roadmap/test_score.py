@@ -263,3 +263,18 @@ def test_geojson_in_a_named_crs_and_multilines_read_as_lines(tmp_path: Path) -> 
     frame = MetricFrame(None, [g])  # its own projected CRS: scored in it, as given
     assert frame.crs == "EPSG:32616"
     assert frame.graph(g, CONFIG.snap_m).length_m == pytest.approx(TRUTH_M)
+
+
+def test_matching_is_maximum_on_two_copies_of_one_road() -> None:
+    # Two samplings of the same 4 km road 0.3 m apart, each point within reach of a dozen of
+    # the other's: the ladder on which scipy's Hopcroft-Karp search never returned.
+    x = np.arange(0.0, 4000.0, 2.5)
+    a = np.stack((x, np.zeros_like(x)), axis=1)
+    b = np.stack((x[::-1] + 1.1, np.full_like(x, 0.3)), axis=1)[:-7]
+    got = match_one_to_one(a, b, 15.0)
+    assert (got >= 0).sum() == len(b)  # every b point matched: the most any matching can
+    used = got[got >= 0]
+    assert len(np.unique(used)) == len(used)  # one to one
+    assert np.all(np.linalg.norm(a[got >= 0] - b[used], axis=1) <= 15.0)
+    none = match_one_to_one(a, b + 100.0, 15.0)
+    assert (none == -1).all()
