@@ -267,7 +267,7 @@ def test_geojson_in_a_named_crs_and_multilines_read_as_lines(tmp_path: Path) -> 
 
 def test_matching_is_maximum_on_two_copies_of_one_road() -> None:
     # Two samplings of the same 4 km road 0.3 m apart, each point within reach of a dozen of
-    # the other's: the ladder on which scipy's Hopcroft-Karp search never returned.
+    # the other's: two maps of the same roads, as bench/map_incremental.py scores them.
     x = np.arange(0.0, 4000.0, 2.5)
     a = np.stack((x, np.zeros_like(x)), axis=1)
     b = np.stack((x[::-1] + 1.1, np.full_like(x, 0.3)), axis=1)[:-7]
