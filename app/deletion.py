@@ -40,7 +40,7 @@ from app.models import (
     MapVersion,
     ModelVersion,
 )
-from app.runtime import refined_labels_name
+from app.runtime import BUILD_STATE_PREFIX, refined_labels_name
 from app.storage import Storage
 from app.tus import partial_paths
 from ml.data.cache import FileCache
@@ -181,6 +181,19 @@ def _maps(session: Session, drive: Drive, out: Deleted) -> None:
                     )
                 )
         if drive.id in version.drive_ids:
+            # The build state (app.tasks.map_build) holds the drive's passes: it goes, and
+            # the next build of the area starts from scratch, without the drive.
+            state = [k for k in version.files if k.startswith(BUILD_STATE_PREFIX)]
+            for key in state:
+                entry = version.files[key]
+                out.keys.append((entry["storage_key"], entry["sha256"]))
+            version.files = {k: v for k, v in version.files.items() if k not in state}
+            if version.job_id and state:
+                session.execute(
+                    delete(JobArtifact).where(
+                        JobArtifact.job_id == version.job_id, JobArtifact.name.in_(state)
+                    )
+                )
             note = f"drive {drive.id} was deleted"
             version.needs_rebuild = True
             version.rebuild_reason = (

@@ -11,6 +11,7 @@ The names of maps.py stay importable from `app.runtime`, where they lived before
 """
 
 from app.runtime.maps import (
+    BUILD_STATE_PREFIX,
     MAP_CORRECTIONS,
     MAP_DOCUMENT,
     MAP_GEOJSON,
@@ -26,6 +27,7 @@ from app.runtime.maps import (
 )
 
 __all__ = [
+    "BUILD_STATE_PREFIX",
     "MAP_CORRECTIONS",
     "MAP_DOCUMENT",
     "MAP_GEOJSON",

@@ -28,6 +28,9 @@ MAP_GEOJSON = "map.geojson"
 MAP_PNG = "map.png"
 # Per drive, its estimated slow GPS error (ml.roadmap.refine), and its labels refined by it.
 MAP_CORRECTIONS = "corrections.npz"
+# The build's state, which the next build of the area updates (ml.roadmap.update): the
+# drives' aligned passes, so a deleted drive's version loses them (app.deletion).
+BUILD_STATE_PREFIX = "build/"
 
 
 def refined_labels_name(drive_id: str) -> str:

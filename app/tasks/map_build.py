@@ -7,7 +7,7 @@ version (DESIGN.md: a handler downloads, calls one ml step, uploads and writes r
 
 import hashlib
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,14 @@ from app.drives import latest_annotations
 from app.jobkinds import MAP_BUILD
 from app.jobs import JobContext, JobFailed, job_handler
 from app.models import Area, Blob, Drive, DriveState, MapVersion, NodeStatus
-from app.runtime import MAP_CORRECTIONS, MAP_DOCUMENT, MAP_GEOJSON, MAP_PNG, refined_labels_name
+from app.runtime import (
+    BUILD_STATE_PREFIX,
+    MAP_CORRECTIONS,
+    MAP_DOCUMENT,
+    MAP_GEOJSON,
+    MAP_PNG,
+    refined_labels_name,
+)
 from app.tasks.common import NPZ_MEDIA_TYPE, materialize, version_file
 from ml.roadmap import build
 from ml.roadmap.build import (
@@ -31,6 +38,7 @@ from ml.roadmap.build import (
     AreaMapResult,
     AreaNodes,
     build_area_map,
+    can_update,
 )
 from ml.roadmap.graph import Intersection
 from ml.track import read_track_csv
@@ -53,6 +61,7 @@ class _AreaInputs:
     drives: list[_StoredDrive]
     nodes: AreaNodes
     latest: tuple[int, str] | None  # latest version number and its input hash
+    latest_files: dict[str, Any]  # the latest version's stored files (its build state)
 
 
 def _area_inputs(ctx: JobContext, area_id: str) -> _AreaInputs:
@@ -107,6 +116,7 @@ def _area_inputs(ctx: JobContext, area_id: str) -> _AreaInputs:
                 next_node_number=area.next_node_number,
             ),
             latest=(latest.version, latest.input_sha256) if latest else None,
+            latest_files=dict(latest.files) if latest else {},
         )
 
 
@@ -122,16 +132,65 @@ def _input_hash(inputs: _AreaInputs, conf: AreaMapConfig) -> str:
     return digest.hexdigest()
 
 
-def _download(ctx: JobContext, drives: list[_StoredDrive], work: Path) -> list[AreaDrive]:
+# The build folder's files a version keeps so that the next build can update it
+# (ml.roadmap.update), stored as "build/<path>".
+_STATE_FILES = (build.RESULT, *build.STATE_FILES)
+
+
+def _state_name(path: str) -> str:
+    return f"{BUILD_STATE_PREFIX}{path}"
+
+
+def _previous_build(
+    ctx: JobContext, inputs: _AreaInputs, work: Path
+) -> tuple[Path | None, set[str]]:
+    """The latest version's build folder, as far as an update reads it, under work/previous;
+    and the drives whose refined labels it holds for labels that are still theirs (their
+    labels need no download: the build keeps those files). (None, set()) when the version
+    kept no state (an older version, or a drive of it was deleted)."""
+    files = inputs.latest_files
+    if not all(_state_name(p) in files for p in _STATE_FILES) or MAP_CORRECTIONS not in files:
+        return None, set()
+    prev = work / "previous"
+    for path in _STATE_FILES:
+        (prev / path).parent.mkdir(parents=True, exist_ok=True)
+        materialize(ctx, files[_state_name(path)]["storage_key"], prev / path)
+    materialize(ctx, files[MAP_CORRECTIONS]["storage_key"], prev / build.CORRECTIONS)
+    result = AreaMapResult.load(prev)
+    kept = set()
+    current = {d.drive_id: d.labels_sha256 for d in inputs.drives}
+    (prev / build.REFINED_DIR).mkdir()
+    for drive_id, refined in result.refined.items():
+        entry = files.get(refined_labels_name(drive_id))
+        if entry is not None and current.get(drive_id) == refined.source_sha256:
+            materialize(ctx, entry["storage_key"], refined.path)
+            kept.add(drive_id)
+    return prev, kept
+
+
+def _tracks(ctx: JobContext, drives: list[_StoredDrive]) -> list[AreaDrive]:
     out = []
     for drive in drives:
         ctx.check_cancelled()
         track = read_track_csv(ctx.storage.get_bytes(drive.track_key), drive.track_source)
-        labels = report = None
-        if drive.labels_key is not None and drive.report_key is not None:
-            labels = materialize(ctx, drive.labels_key, work / f"{drive.drive_id}-labels.npz")
-            report = materialize(ctx, drive.report_key, work / f"{drive.drive_id}-report.json")
-        out.append(AreaDrive(drive.drive_id, track, labels, report))
+        out.append(AreaDrive(drive.drive_id, track))
+    return out
+
+
+def _with_labels(
+    ctx: JobContext, drives: list[_StoredDrive], tracks: list[AreaDrive], work: Path, kept: set[str]
+) -> list[AreaDrive]:
+    """The drives with their labels, except those in kept (the previous build's refined
+    labels of these very labels are kept as they are)."""
+    out = []
+    for drive, area_drive in zip(drives, tracks, strict=True):
+        ctx.check_cancelled()
+        if drive.drive_id in kept or not (drive.labels_key and drive.report_key):
+            out.append(area_drive)
+            continue
+        labels = materialize(ctx, drive.labels_key, work / f"{drive.drive_id}-labels.npz")
+        report = materialize(ctx, drive.report_key, work / f"{drive.drive_id}-report.json")
+        out.append(replace(area_drive, labels_path=labels, report_path=report))
     return out
 
 
@@ -155,9 +214,17 @@ def build_map_job(ctx: JobContext) -> dict[str, Any]:
     work_root.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=work_root) as tmp:
         work = Path(tmp)
-        drives = _download(ctx, inputs.drives, work)
+        previous, kept = _previous_build(ctx, inputs, work)
+        tracks = _tracks(ctx, inputs.drives)
+        if previous is not None and not can_update(
+            previous, conf, tracks, inputs.nodes, inputs.area
+        ):
+            previous, kept = None, set()  # from scratch: every drive's labels refined
+        drives = _with_labels(ctx, inputs.drives, tracks, work, kept)
         try:
-            out = build_area_map(conf, drives, inputs.nodes, inputs.area, work / "map", progress)
+            out = build_area_map(
+                conf, drives, inputs.nodes, inputs.area, work / "map", progress, previous
+            )
         except AreaMapError as exc:
             if exc.proposed is not None and exc.next_node_number is not None:
                 _store_proposals(ctx, area_id, exc.proposed, exc.next_node_number)
@@ -179,6 +246,10 @@ def _upload(ctx: JobContext, out: Path, result: AreaMapResult) -> dict[str, Any]
         (MAP_CORRECTIONS, build.CORRECTIONS, NPZ_MEDIA_TYPE),
     ):
         files[name] = version_file(ctx, name, (out / local).read_bytes(), media_type)
+    for path in _STATE_FILES:
+        media = "application/json" if path.endswith(".json") else NPZ_MEDIA_TYPE
+        name = _state_name(path)
+        files[name] = version_file(ctx, name, (out / path).read_bytes(), media)
     for drive_id, refined in result.refined.items():
         name = refined_labels_name(drive_id)
         files[name] = {

@@ -31,6 +31,7 @@ from ml.roadmap.evidence import branch_points, drop_strays
 from ml.roadmap.fit import (
     Buckets,
     MapBuildConfig,
+    VariantSeeds,
     bucket_tracks,
     drop_duplicates,
     drop_rare,
@@ -181,9 +182,11 @@ def _observation_rows(
     buckets: Buckets,
     segments: dict[SegmentId, Segment],
     config: MapBuildConfig,
+    free_segments: bool = True,
 ) -> int:
     """Lateral residuals of the passes from their segment's fit, and the segments' own
-    corrections (knots after the tracks' 2 * knots.n); -> the number of unknowns."""
+    corrections (knots after the tracks' 2 * knots.n; none when not free_segments: the
+    segments are a map's consensus, held as they are); -> the number of unknowns."""
     from scipy.spatial import cKDTree
 
     stride = max(round(0.5 / config.track_dt_s), 1)  # a residual every ~0.5 s is plenty
@@ -198,14 +201,15 @@ def _observation_rows(
         tree = cKDTree(curve)
         n_bins = max(math.ceil(seg.length_m / config.align_bin_m), 1)
         bins = n_unknowns + np.arange(n_bins + 1)
-        n_unknowns += n_bins + 1
-        # The segment's correction: smooth along it, otherwise free.
-        prior.add(
-            [bins[1:], bins[:-1]],
-            [1.0 / config.align_bin_step_m, -1.0 / config.align_bin_step_m],
-            np.zeros(n_bins),
-        )
-        prior.add([bins], [1.0 / (10.0 * config.pass_sigma_m)], np.zeros(n_bins + 1))
+        if free_segments:
+            n_unknowns += n_bins + 1
+            # The segment's correction: smooth along it, otherwise free.
+            prior.add(
+                [bins[1:], bins[:-1]],
+                [1.0 / config.align_bin_step_m, -1.0 / config.align_bin_step_m],
+                np.zeros(n_bins),
+            )
+            prior.add([bins], [1.0 / (10.0 * config.pass_sigma_m)], np.zeros(n_bins + 1))
         for p in buckets.by_segment.get(seg_id, []):
             k = np.arange(1, p.xy_m.shape[0] - 1, stride)
             if k.size == 0 or p.first_index < 0:
@@ -218,18 +222,17 @@ def _observation_rows(
             u = np.clip(d_grid[j] / max(seg.length_m, 1e-9) * n_bins, 0.0, n_bins)
             j0 = np.minimum(np.floor(u).astype(np.int64), n_bins - 1)
             v = u - j0
-            rows.add(
-                [k0, k0 + 1, knots.n + k0, knots.n + k0 + 1, bins[j0], bins[j0 + 1]],
-                [
-                    n[:, 0] * (1 - w) / noise,
-                    n[:, 0] * w / noise,
-                    n[:, 1] * (1 - w) / noise,
-                    n[:, 1] * w / noise,
-                    -(1 - v) / noise,
-                    -v / noise,
-                ],
-                r / noise,
-            )
+            cols = [k0, k0 + 1, knots.n + k0, knots.n + k0 + 1]
+            vals = [
+                n[:, 0] * (1 - w) / noise,
+                n[:, 0] * w / noise,
+                n[:, 1] * (1 - w) / noise,
+                n[:, 1] * w / noise,
+            ]
+            if free_segments:
+                cols += [bins[j0], bins[j0 + 1]]
+                vals += [-(1 - v) / noise, -v / noise]
+            rows.add(cols, vals, r / noise)
     return n_unknowns
 
 
@@ -270,6 +273,38 @@ def align_passes(
         corrected = [t - _track_error_m(knots, err, i, t.shape[0]) for i, t in enumerate(tracks)]
         buckets = bucket_tracks(corrected, nodes, config)
     return corrected, buckets
+
+
+def align_to_map(
+    tracks_xy_m: Sequence[FloatArray],
+    nodes: NodeIndex,
+    reference: dict[SegmentId, Segment],
+    config: MapBuildConfig,
+    seeds: VariantSeeds | None = None,
+) -> tuple[list[FloatArray], Buckets]:
+    """New passes with their slow error estimated against an existing map's segments, which
+    stay as they are (the many passes that fitted them pinned them), and their buckets.
+
+    What an incremental build does with a new drive's passes instead of aligning every pass
+    again: one pass's unknowns, observed through its lateral residuals from the map. A pass
+    on no reference segment is left as it was, as align_passes leaves a pass seen alone.
+    """
+    tracks = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in tracks_xy_m]
+    buckets = bucket_tracks(tracks, nodes, config, seeds)
+    if not config.align_iterations or not tracks:
+        return tracks, buckets
+    knots = _knot_grid(tracks, config)
+    err = np.zeros((knots.n, 2))
+    prior, obs = _Rows(), _Rows()
+    _prior_rows(prior, knots, err, config)
+    driven = {s: g for s, g in reference.items() if s in buckets.by_segment}
+    n_unknowns = _observation_rows(prior, obs, knots, buckets, driven, config, False)
+    if obs.n_rows == 0:
+        return tracks, buckets
+    x = _robust_solve(prior, obs, n_unknowns, _ROBUST_ROUNDS)
+    err = np.stack((x[: knots.n], x[knots.n : 2 * knots.n]), axis=1)
+    corrected = [t - _track_error_m(knots, err, i, t.shape[0]) for i, t in enumerate(tracks)]
+    return corrected, bucket_tracks(corrected, nodes, config, seeds)
 
 
 # --------------------------------------------------------------------------- pinned joins
@@ -376,6 +411,16 @@ def build_map(
     return build_map_aligned(tracks_xy_m, nodes, config)[0]
 
 
+@dataclass(frozen=True, eq=False)
+class MapFit:
+    """A build's map and what an incremental update of it starts from (ml.roadmap.update)."""
+
+    road_map: RoadMap
+    aligned: list[FloatArray]  # the tracks with their estimated slow GPS error taken off
+    fits: dict[SegmentId, Segment]  # step 2's fits of every driven segment, before any drop
+    sequences: list[list[SegmentId]]  # each aligned track's segments, in driving order
+
+
 def build_map_aligned(
     tracks_xy_m: Sequence[FloatArray], nodes: NodeIndex, config: MapBuildConfig
 ) -> tuple[RoadMap, list[FloatArray]]:
@@ -386,6 +431,14 @@ def build_map_aligned(
     (ml.roadmap.evidence.branch_points) and the tracks are bucketed and aligned again: the
     returned map's nodes are then the given ones plus those.
     """
+    fit = build_map_fit(tracks_xy_m, nodes, config)
+    return fit.road_map, fit.aligned
+
+
+def build_map_fit(
+    tracks_xy_m: Sequence[FloatArray], nodes: NodeIndex, config: MapBuildConfig
+) -> MapFit:
+    """build_map_aligned with the fits and sequences an incremental update needs."""
     buckets, aligned = _aligned_buckets(tracks_xy_m, nodes, config)
     fits = fit_initial(buckets, config)
     if config.branch is not None:
@@ -394,13 +447,19 @@ def build_map_aligned(
             nodes = with_branch_nodes(nodes, points, config.branch.radius_m)
             buckets, aligned = _aligned_buckets(tracks_xy_m, nodes, config)
             fits = fit_initial(buckets, config)
+    return MapFit(finish_map(fits, nodes, config), aligned, fits, buckets.sequences)
+
+
+def finish_map(fits: dict[SegmentId, Segment], nodes: NodeIndex, config: MapBuildConfig) -> RoadMap:
+    """Steps after the fits: rare, duplicate and stray roads left out, the paper's refit
+    with neighbours, the joins pinned."""
     initial = drop_strays(
         drop_duplicates(drop_rare(fits, config.min_traversals), config), config.evidence
     )
     segments = refit_with_neighbours(initial, config)
     if config.pin_joins:
         segments = pin_joins(segments, config)
-    return RoadMap(nodes, segments, config.sample_step_m), aligned
+    return RoadMap(nodes, segments, config.sample_step_m)
 
 
 def _aligned_buckets(

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import itertools
 import json
 import math
 import shutil
@@ -30,7 +31,7 @@ import numpy as np
 
 from ml.annotate import AnnotateConfig
 from ml.geo import LocalFrame
-from ml.roadmap.align import build_map_aligned, join_stats
+from ml.roadmap.align import build_map_fit, join_stats
 from ml.roadmap.evidence import BranchConfig
 from ml.roadmap.export import centreline_geojson
 from ml.roadmap.fit import MapBuildConfig
@@ -41,7 +42,7 @@ from ml.roadmap.proposals import (
     ProposalConfig,
     match_node_ids,
     propose_nodes,
-    track_skeleton,
+    skeleton_config,
     waypoints,
 )
 from ml.roadmap.refine import (
@@ -49,8 +50,22 @@ from ml.roadmap.refine import (
     clip_passes,
     corrections_npz,
     drive_corrections,
+    load_corrections,
     refine_labels,
     sampled_passes,
+)
+from ml.roadmap.skeleton import add_density, density_lines_m, trace_density
+from ml.roadmap.update import (
+    STATE_DIR,
+    STATE_NAMES,
+    BuildState,
+    Density,
+    UpdateStats,
+    is_build_node,
+    is_waypoint,
+    load_state,
+    save_state,
+    update_fits,
 )
 from ml.track import Track, write_track_csv
 
@@ -60,6 +75,8 @@ MAP_PNG: Final = "map.png"
 CORRECTIONS: Final = "corrections.npz"
 REFINED_DIR: Final = "refined"
 RESULT: Final = "result.json"  # written last: a folder with it is complete
+# What the next build updates this one from (ml.roadmap.update), paths under out_dir.
+STATE_FILES: Final = tuple(f"{STATE_DIR}/{name}" for name in STATE_NAMES)
 
 MAP_SAMPLE_DT_S: Final = 0.1  # smoothed tracks sampled densely: ~1 m apart at town speeds
 
@@ -230,6 +247,7 @@ def _pieces(
 ) -> _Pieces:
     out = _Pieces([], [], [])
     for i, drive in enumerate(drives):
+        say(0.4 * i / max(len(drives), 1), f"smoothing drive {i + 1} of {len(drives)}")
         passes = sampled_passes(
             drive.track, area.frame, conf.sample_dt_s, _trace_config(conf, drive.track)
         )
@@ -237,7 +255,6 @@ def _pieces(
             out.owners.append(drive.drive_id)
             out.times_s.append(t)
             out.xy_m.append(xy)
-        say(0.4 * (i + 1) / len(drives), f"smoothed drive {i + 1}")
     return out
 
 
@@ -259,13 +276,19 @@ def node_id(number: int) -> str:
 
 
 def _named_proposals(
-    conf: AreaMapConfig, nodes: AreaNodes, tracks: list[np.ndarray], lines: list[np.ndarray]
+    conf: AreaMapConfig,
+    nodes: AreaNodes,
+    tracks: list[np.ndarray],
+    lines: list[np.ndarray],
+    previous: Sequence[Intersection] = (),
+    first_number: int = 1,
 ) -> tuple[list[Intersection], int]:
-    """Proposals with the ids of the known nodes near them, the rest named n<k> afresh;
-    and the next free number."""
-    proposed = match_node_ids(nodes.known, propose_nodes(tracks, conf.proposal, lines=lines))
-    known_ids = {n.node_id for n in nodes.known}
-    number = nodes.next_node_number
+    """Proposals with the ids of the known nodes near them (and of the previous build's
+    nodes, which its fits name), the rest named n<k> afresh; and the next free number."""
+    known = [*nodes.known, *previous]
+    proposed = match_node_ids(known, propose_nodes(tracks, conf.proposal, lines=lines))
+    known_ids = {n.node_id for n in known}
+    number = max(nodes.next_node_number, first_number)
     named = []
     for node in proposed:
         if node.node_id not in known_ids:
@@ -280,12 +303,29 @@ def _refine(
     corrections: dict[str, DriveCorrection],
     area: AreaFrame,
     tmp: Path,
+    previous: _Previous | None = None,
 ) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
     """Each drive's labels with its slow GPS error (as the map build estimated it) taken off,
-    written as refined/<drive>.npz; the files' entries and counts for the stats."""
+    written as refined/<drive>.npz; the files' entries and counts for the stats. A drive the
+    previous build refined keeps its file when no labels are given or they are the same
+    (an incremental build leaves old drives' corrections as they were)."""
     entries: dict[str, dict[str, Any]] = {}
-    n_drives, frames, refined, shift_m2 = 0, 0, 0, 0.0
+    n_drives, frames, refined, shift_m2, kept = 0, 0, 0, 0.0, 0
+    before = previous.result.refined if previous else {}
     for drive in drives:
+        old = before.get(drive.drive_id)
+        if old is not None and (
+            drive.labels_path is None or _sha256_file(drive.labels_path) == old.source_sha256
+        ):
+            name = f"{REFINED_DIR}/{drive.drive_id}.npz"
+            shutil.copyfile(old.path, tmp / name)
+            entries[drive.drive_id] = {
+                "file": name,
+                "source_sha256": old.source_sha256,
+                "frames_refined": old.frames_refined,
+            }
+            kept += 1
+            continue
         correction = corrections.get(drive.drive_id)
         if correction is None or drive.labels_path is None or drive.report_path is None:
             continue
@@ -321,12 +361,102 @@ def _refine(
         "frames_refined": refined,
         "shift_rms_m": round(math.sqrt(shift_m2 / refined), 3) if refined else 0.0,
     }
+    if previous is not None:
+        counts["kept_from_previous"] = kept  # files copied: the counts above are the others
     return entries, counts
 
 
 def _track_km(tracks: list[np.ndarray]) -> float:
     metres = sum(float(np.sum(np.linalg.norm(np.diff(t, axis=0), axis=1))) for t in tracks)
     return round(metres / 1000.0, 3)
+
+
+def _compat_key(conf: AreaMapConfig, nodes: AreaNodes, area: AreaFrame) -> str:
+    """What a build's state must share with the next build for that one to update it."""
+    accepted = sorted(nodes.accepted, key=lambda n: n.node_id)
+    key = repr((conf, accepted, area.area_id, area.box_m, area.frame.to_dict()))
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def _track_sha(drive: AreaDrive) -> str:
+    return hashlib.sha256(write_track_csv(drive.track)).hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class _Previous:
+    """The build an incremental one starts from: its folder, state and result."""
+
+    out_dir: Path
+    state: BuildState
+    result: AreaMapResult
+
+
+def can_update(
+    previous: Path,
+    conf: AreaMapConfig,
+    drives: Sequence[AreaDrive],
+    nodes: AreaNodes,
+    area: AreaFrame,
+) -> bool:
+    """Whether build_area_map would update the build in `previous` rather than start from
+    scratch (the drives' tracks are what it compares; their labels are not read)."""
+    return _usable_previous(previous, conf, drives, nodes, area) is not None
+
+
+def _usable_previous(
+    previous: Path | None,
+    conf: AreaMapConfig,
+    drives: Sequence[AreaDrive],
+    nodes: AreaNodes,
+    area: AreaFrame,
+) -> _Previous | None:
+    """The previous build when this one can update it: same config, frame and admin nodes,
+    and every drive it saw still here with the same track. Otherwise None (from scratch:
+    a drive deleted or re-uploaded must leave the map, which only a full build does)."""
+    if previous is None or not (Path(previous) / RESULT).is_file():
+        return None
+    if conf.proposal.source == "events" and not nodes.accepted:
+        return None  # the branch-and-merge proposer reads every pass: no update of its own
+    state = load_state(previous)
+    if state is None or state.compat_key != _compat_key(conf, nodes, area):
+        return None
+    here = {d.drive_id: d for d in drives}
+    if any(i not in here or _track_sha(here[i]) != sha for i, sha in state.drives.items()):
+        return None
+    return _Previous(Path(previous), state, AreaMapResult.load(previous))
+
+
+def _stable_waypoints(
+    fresh: list[Intersection], previous: NodeIndex | None, taken: set[str]
+) -> list[Intersection]:
+    """Waypoints with the ids of the previous build's waypoints at their places (the fits it
+    kept name them), the others numbered past every id in use."""
+    before = [n for n in previous.nodes if is_waypoint(n.node_id)] if previous else []
+    if not before:
+        return fresh
+    matched = match_node_ids(before, fresh, max_dist_m=1.0)
+    used = taken | {n.node_id for n in before}
+    ids = (f"w{k}" for k in itertools.count() if f"w{k}" not in used)
+    named = {n.node_id for n in before}
+    return [
+        n if n.node_id in named else Intersection(next(ids), n.x_m, n.y_m, n.radius_m)
+        for n in matched
+    ]
+
+
+def _skeleton(
+    conf: AreaMapConfig, tracks: list[np.ndarray], previous: _Previous | None
+) -> tuple[list[np.ndarray], Density | None]:
+    """The skeleton lines of every pass (the previous build's density plus the new passes')
+    and that density; none when neither the proposals nor the waypoints read it."""
+    if conf.proposal.source == "events" and conf.waypoint_split_m <= 0:
+        return [], None
+    sk = skeleton_config(conf.proposal)
+    density = previous.state.density if previous else None
+    if any(len(t) >= 2 for t in tracks):
+        own = trace_density(tracks, sk)
+        density = own if density is None else add_density(density, own)
+    return ([] if density is None else density_lines_m(*density, sk)), density
 
 
 def _build_into(
@@ -336,15 +466,21 @@ def _build_into(
     area: AreaFrame,
     tmp: Path,
     say: Progress,
+    previous: _Previous | None = None,
 ) -> dict[str, Any]:
-    """The map's files under tmp; returns result.json's content (without the input key)."""
-    pieces = _pieces(conf, drives, area, say)
+    """The map's files under tmp; returns result.json's content (without the input key).
+    With previous, only the drives it did not see are smoothed and fitted (ml.roadmap.update)."""
+    seen = previous.state.drives if previous else {}
+    new_drives = [d for d in drives if d.drive_id not in seen]
+    pieces = _pieces(conf, new_drives, area, say)
     tracks = pieces.xy_m
     say(0.4, "proposing nodes")
-    # The skeleton serves the skeleton proposals and the waypoints; neither may want it.
-    needs_lines = conf.proposal.source != "events" or conf.waypoint_split_m > 0
-    lines = track_skeleton(tracks, conf.proposal) if needs_lines else []
-    proposed, next_number = _named_proposals(conf, nodes, tracks, lines)
+    lines, density = _skeleton(conf, tracks, previous)
+    before, first_number = [], nodes.next_node_number
+    if previous is not None:
+        before = [n for n in previous.state.nodes.nodes if not is_build_node(n.node_id)]
+        first_number = max(first_number, previous.result.next_node_number)
+    proposed, next_number = _named_proposals(conf, nodes, tracks, lines, before, first_number)
     use, node_source = (
         (list(nodes.accepted), "accepted") if nodes.accepted else (proposed, "proposed")
     )
@@ -357,12 +493,25 @@ def _build_into(
     # The build's own: in the map, not among the area's nodes or proposals.
     split, proposal = conf.waypoint_split_m, conf.proposal
     between = waypoints(lines, use, split, proposal.skeleton_radius_m, proposal.skeleton_join_m)
+    between = _stable_waypoints(
+        between, previous.state.nodes if previous else None, {n.node_id for n in use}
+    )
     say(0.5, f"fitting segments between {len(use)} nodes and {len(between)} waypoints")
     use = use + between
     build = conf.build
     if node_source == "proposed" and build.branch is None:
         build = replace(build, branch=conf.branch_proposed)
-    road_map, aligned = build_map_aligned(tracks, NodeIndex.build(use), build)
+    update: UpdateStats | None = None
+    if previous is None:
+        fit = build_map_fit(tracks, NodeIndex.build(use), build)
+        owners, all_aligned = pieces.owners, fit.aligned
+    else:
+        fit, update = update_fits(previous.state, tracks, NodeIndex.build(use), build)
+        owners = previous.state.owners + pieces.owners
+        all_aligned = previous.state.aligned_xy_m + fit.aligned
+    road_map, aligned = fit.road_map, fit.aligned
+    # The passes the map is drawn over: the old drives' as the state keeps them (aligned).
+    drawn = tracks if previous is None else previous.state.aligned_xy_m + tracks
     if not road_map.segments:
         raise AreaMapError(
             f"area {area.area_id}: no road between two nodes was driven", proposed, next_number
@@ -370,7 +519,7 @@ def _build_into(
     joins = join_stats(road_map.segments)
     stats: dict[str, Any] = {
         "drives": len(drives),
-        "track_km": _track_km(tracks),
+        "track_km": _track_km(drawn),
         "nodes": len(road_map.nodes.nodes),
         "proposed_nodes": len(proposed),
         "waypoints": len(between),
@@ -386,13 +535,36 @@ def _build_into(
     (tmp / MAP_JSON).write_bytes(map_json_bytes(doc))
     geojson = centreline_geojson(road_map, area.frame, use)
     (tmp / MAP_GEOJSON).write_bytes(json.dumps(geojson, sort_keys=True).encode())
-    (tmp / MAP_PNG).write_bytes(map_over_traces_png(road_map, tracks))
+    (tmp / MAP_PNG).write_bytes(map_over_traces_png(road_map, drawn))
+    if previous is not None and update is not None:
+        stats["incremental"] = {
+            "from_input_key": previous.result.input_key,
+            "new_drives": len(new_drives),
+            "pieces_rebucketed": update.pieces_rebucketed,
+            "pieces_kept": len(previous.state.owners) - update.pieces_rebucketed,
+            "segments_refitted": update.segments_refitted,
+            "nodes_changed": update.nodes_changed,
+        }
     say(0.9, "refining the drives' labels against the map")
     corrections = drive_corrections(pieces.owners, pieces.times_s, tracks, aligned)
+    if previous is not None:
+        old, _ = load_corrections((previous.out_dir / CORRECTIONS).read_bytes())
+        corrections = {**old, **corrections}
     (tmp / CORRECTIONS).write_bytes(corrections_npz(corrections, area.frame))
     (tmp / REFINED_DIR).mkdir()
-    refined, counts = _refine(drives, corrections, area, tmp)
+    refined, counts = _refine(drives, corrections, area, tmp, previous)
     stats["refined_labels"] = counts
+    state = BuildState(
+        compat_key=_compat_key(conf, nodes, area),
+        drives={**seen, **{d.drive_id: _track_sha(d) for d in new_drives}},
+        owners=owners,
+        aligned_xy_m=all_aligned,
+        sequences=fit.sequences,
+        fits=fit.fits,
+        nodes=road_map.nodes,
+        density=density,
+    )
+    save_state(state, area.frame, tmp)
     return {
         "node_source": node_source,
         "stats": stats,
@@ -412,10 +584,16 @@ def build_area_map(
     frame: AreaFrame,
     out_dir: Path,
     progress: Progress | None = None,
+    previous: Path | None = None,
 ) -> Path:
     """Build the area's map from its drives into out_dir; returns out_dir (read it with
     AreaMapResult.load). Skips the work when out_dir holds the result of the same inputs
-    and config. Raises AreaMapError when the drives make no map."""
+    and config. Raises AreaMapError when the drives make no map.
+
+    previous: an earlier build's folder of this area. When it saw a subset of these drives
+    with the same config and admin nodes, the build updates it with the others
+    (ml.roadmap.update; stats["incremental"] says what was done again); otherwise it builds
+    from scratch."""
     out_dir = Path(out_dir)
     if not tracks:
         raise AreaMapError(f"area {frame.area_id}: no drives to build a map from")
@@ -428,7 +606,8 @@ def build_area_map(
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        result = {"input_key": key, **_build_into(conf, tracks, nodes, frame, tmp, say)}
+        base = _usable_previous(previous, conf, tracks, nodes, frame)
+        result = {"input_key": key, **_build_into(conf, tracks, nodes, frame, tmp, say, base)}
         (tmp / RESULT).write_text(json.dumps(result, indent=1, sort_keys=True))
         if out_dir.exists():
             shutil.rmtree(out_dir)

@@ -227,17 +227,38 @@ def _grazing(roads: list[Traversal], nodes: NodeIndex, graze_m: float) -> BoolAr
     return np.bincount(owner, close, minlength=len(roads)) > 0
 
 
+# Per node pair, the middle of each parallel road known so far, variant k at index k.
+VariantSeeds = dict[tuple[str, str], list[FloatArray]]
+
+
+def variant_seeds(segments: dict[SegmentId, Segment]) -> VariantSeeds:
+    """The middles of fitted roads as _road_variants' start: a map updated from a subset of
+    its passes numbers each parallel road as the build that fitted it did (a variant number
+    missing from segments gets a middle no pass comes near)."""
+    seeds: VariantSeeds = {}
+    for seg_id, seg in segments.items():
+        if isinstance(seg_id, RoadId):
+            known = seeds.setdefault((seg_id.from_node, seg_id.to_node), [])
+            known += [np.full(2, np.inf)] * (seg_id.variant + 1 - len(known))
+            known[seg_id.variant] = seg.xy_m(seg.length_m / 2)
+    return seeds
+
+
 def _road_variants(
-    pieces: list[list[Traversal]], nodes: NodeIndex, config: MapBuildConfig
+    pieces: list[list[Traversal]],
+    nodes: NodeIndex,
+    config: MapBuildConfig,
+    seeds: VariantSeeds | None = None,
 ) -> dict[int, RoadId]:
     """RoadId of every road piece (keyed by id()), telling parallel roads of one pair apart.
 
     A piece that grazes a third node gets none (see MapBuildConfig.graze_m), so it and the
     turns on either side of it are left out of the map.
-    Deterministic: the first traversal (track order) of a pair defines variant 0.
+    Deterministic: the first traversal (track order) of a pair defines variant 0, after the
+    seeds' variants.
     """
     sep_m = config.variant_sep_m
-    centres: dict[tuple[str, str], list[FloatArray]] = {}
+    centres: VariantSeeds = {pair: list(mids) for pair, mids in (seeds or {}).items()}
     out: dict[int, RoadId] = {}
     roads = [p for track in pieces for p in track if p.inside is None]
     grazing = _grazing(roads, nodes, config.graze_m)
@@ -257,15 +278,18 @@ def _road_variants(
 
 
 def bucket_tracks(
-    tracks_xy_m: Sequence[FloatArray], nodes: NodeIndex, config: MapBuildConfig
+    tracks_xy_m: Sequence[FloatArray],
+    nodes: NodeIndex,
+    config: MapBuildConfig,
+    seeds: VariantSeeds | None = None,
 ) -> Buckets:
     """Step 1 of the paper: tracks (each (N, 2), densely sampled, local frame) -> buckets.
 
     A turn needs the road before and after it, so a turn traversal is kept only between two
-    complete road traversals.
+    complete road traversals. seeds: parallel roads known before (variant_seeds).
     """
     pieces = [_track_pieces(t, nodes, i, config.min_excursion_m) for i, t in enumerate(tracks_xy_m)]
-    road_of = _road_variants(pieces, nodes, config)
+    road_of = _road_variants(pieces, nodes, config, seeds)
     by_segment: dict[SegmentId, list[Traversal]] = {}
     sequences: list[list[SegmentId]] = []
     for track in pieces:

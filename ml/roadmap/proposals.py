@@ -648,11 +648,13 @@ def track_skeleton(
     tracks = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in tracks_xy_m]
     if not any(t.shape[0] >= 2 for t in tracks):
         return []
-    return skeleton_lines_m(
-        tracks,
-        SkeletonConfig(
-            min_traces=config.skeleton_min_traces, close_cells=config.skeleton_close_cells
-        ),
+    return skeleton_lines_m(tracks, skeleton_config(config))
+
+
+def skeleton_config(config: ProposalConfig) -> SkeletonConfig:
+    """The skeleton the proposals and waypoints are read from."""
+    return SkeletonConfig(
+        min_traces=config.skeleton_min_traces, close_cells=config.skeleton_close_cells
     )
 
 

@@ -103,7 +103,9 @@ def trace_density(
     if not per_trace:
         raise ValueError("no trace has two fixes to draw a road with")
     allxy = np.concatenate(per_trace)
-    lo = allxy.min(axis=0) - 3 * config.cell_m
+    # Cells on the one grid of multiples of cell_m: the densities of two sets of traces add
+    # up cell by cell (add_density), which an incremental map build relies on.
+    lo = (np.floor(allxy.min(axis=0) / config.cell_m) - 3) * config.cell_m
     hi = allxy.max(axis=0) + 3 * config.cell_m
     shape = (int((hi[1] - lo[1]) // config.cell_m) + 1, int((hi[0] - lo[0]) // config.cell_m) + 1)
     raster = Raster((float(lo[0]), float(lo[1])), config.cell_m, shape)
@@ -118,6 +120,28 @@ def trace_density(
         counted.append(np.unique((own[:, None] + offsets[None, :]).ravel()))
     density = np.bincount(np.concatenate(counted), minlength=shape[0] * shape[1])
     return density.astype(np.int32).reshape(shape), raster
+
+
+def add_density(
+    a: tuple[npt.NDArray[np.int32], Raster], b: tuple[npt.NDArray[np.int32], Raster]
+) -> tuple[npt.NDArray[np.int32], Raster]:
+    """The density of two sets of traces from each one's (trace_density, the same cell):
+    the count of distinct traces per cell adds up, as the sets share no trace."""
+    (da, ra), (db, rb) = a, b
+    if ra.cell_m != rb.cell_m:
+        raise ValueError(f"cells differ: {ra.cell_m} and {rb.cell_m} m")
+    cell = ra.cell_m
+    lo = np.minimum(ra.origin_m, rb.origin_m)
+    hi = np.maximum(
+        np.array(ra.origin_m) + np.array(ra.shape[::-1]) * cell,
+        np.array(rb.origin_m) + np.array(rb.shape[::-1]) * cell,
+    )
+    shape = (round((hi[1] - lo[1]) / cell), round((hi[0] - lo[0]) / cell))
+    out = np.zeros(shape, dtype=np.int32)
+    for d, r in ((da, ra), (db, rb)):
+        j0, i0 = (round((r.origin_m[k] - lo[k]) / cell) for k in range(2))
+        out[i0 : i0 + d.shape[0], j0 : j0 + d.shape[1]] += d
+    return out, Raster((float(lo[0]), float(lo[1])), cell, shape)
 
 
 # --------------------------------------------------------------------------- thinning
@@ -230,7 +254,13 @@ def skeleton_lines_m(
 ) -> list[FloatArray]:
     """The density skeleton map of the traces: (K_i, 2) polylines in the traces' metres."""
     config = config or SkeletonConfig()
-    density, raster = trace_density(traces_xy_m, config)
+    return density_lines_m(*trace_density(traces_xy_m, config), config)
+
+
+def density_lines_m(
+    density: npt.NDArray[np.int32], raster: Raster, config: SkeletonConfig
+) -> list[FloatArray]:
+    """skeleton_lines_m from the traces' density (trace_density, add_density)."""
     # Holes between a road's traces would thin into rings: close them first.
     width = config.close_cells
     kernel = (

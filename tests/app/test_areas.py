@@ -170,6 +170,25 @@ def upload_drives(http: httpx.Client, keys: FleetKeys, settings: Settings) -> li
     return ids
 
 
+def _upload_more(http: httpx.Client, keys: FleetKeys, settings: Settings, n: int) -> list[str]:
+    """n more annotated drives of the routes, with noise of their own."""
+    ids = []
+    for k in range(n):
+        i = len(ROUTES) * 2 + k
+        started = datetime(2026, 5, 2, 8, k, tzinfo=UTC)
+        drive = http.post(
+            "/v1/drives", json=drive_body(started_at=started.isoformat()), headers=keys.headers()
+        ).json()
+        track = gps_track(ROUTES[k % len(ROUTES)], i, started.timestamp())
+        resp = tus.upload(
+            http, keys.headers(), drive["id"], "gps", write_track_csv(track), f"d{i}.csv"
+        )
+        assert resp.status_code == 204, resp.text
+        _mark_annotated(settings, drive["id"], track)
+        ids.append(drive["id"])
+    return ids
+
+
 def _build(http: httpx.Client, keys: FleetKeys, area_id: str) -> dict[str, Any]:
     resp = http.post(f"/v1/areas/{area_id}/maps", headers=keys.headers("admin"))
     assert resp.status_code == 202, resp.text
@@ -219,12 +238,18 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     assert (version["version"], version["active"], version["node_source"]) == (1, True, "proposed")
     assert sorted(version["drive_ids"]) == sorted(drive_ids)
     assert version["files"] == [
+        # What the next build updates this version from (ml.roadmap.update).
+        "build/result.json",
+        "build/state/fits.json",
+        "build/state/state.json",
+        "build/state/state.npz",
         "corrections.npz",
         *sorted(f"labels-{d}.npz" for d in drive_ids),
         "map.geojson",
         "map.json",
         "map.png",
     ]
+    assert version["stats"].get("incremental") is None  # the area's first map
     refined = version["stats"]["refined_labels"]
     assert refined["drives"] == len(drive_ids)
     assert refined["frames_refined"] >= 0.9 * refined["frames"] > 0
@@ -281,6 +306,21 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     again = _build(http, keys, area_id)
     assert again["status"] == "succeeded" and again["result"] == {"version": 1, "unchanged": True}
 
+    # Two more drives: the next version updates the first from their passes alone.
+    more = _upload_more(http, keys, settings, 2)
+    second = _build(http, keys, area_id)
+    assert second["status"] == "succeeded", second["error"]
+    v2 = http.get(f"/v1/areas/{area_id}/maps", headers=driver).json()[-1]
+    assert v2["version"] == 2 and sorted(v2["drive_ids"]) == sorted(drive_ids + more)
+    assert v2["stats"]["incremental"]["new_drives"] == 2
+    assert v2["stats"]["incremental"]["pieces_rebucketed"] >= 0
+    assert v2["stats"]["refined_labels"]["kept_from_previous"] == len(drive_ids)
+    assert (
+        len(http.get(f"/v1/areas/{area_id}/maps/2/map.json", headers=driver).json()["segments"])
+        >= 8
+    )
+    _assert_drive_labels(http, keys, more[0], (area_id, 2))
+
     # The admin accepts the proposals: ids stay, and the next build uses them.
     accepted = http.post(
         f"/v1/areas/{area_id}/node-proposals/accept", json={"node_ids": None}, headers=admin
@@ -297,14 +337,16 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     versions = http.get(f"/v1/areas/{area_id}/maps", headers=driver).json()
     assert [(v["version"], v["active"], v["node_source"]) for v in versions] == [
         (1, False, "proposed"),
-        (2, True, "accepted"),
+        (2, False, "proposed"),
+        (3, True, "accepted"),
     ]
-    doc2 = http.get(f"/v1/areas/{area_id}/maps/2/map.json", headers=driver).json()
+    assert versions[-1]["stats"].get("incremental") is None  # other nodes: from scratch
+    doc2 = http.get(f"/v1/areas/{area_id}/maps/3/map.json", headers=driver).json()
     # The accepted nodes, and the build's waypoints along the block's 300 m sides.
     ids2 = {n["id"] for n in doc2["nodes"]}
     assert {i for i in ids2 if not i.startswith("w")} == {n["node_id"] for n in accepted}
     assert ids2 - {n["node_id"] for n in accepted}
-    _assert_drive_labels(http, keys, drive_ids[1], (area_id, 2))
+    _assert_drive_labels(http, keys, drive_ids[1], (area_id, 3))
 
     # Back to version 1, by hand: one active version at a time.
     back = http.post(f"/v1/areas/{area_id}/maps/1/activate", headers=admin)
@@ -322,8 +364,8 @@ def test_map_from_proposed_nodes_then_admin_nodes(
     _mark_annotated(settings, drive_ids[1], gps_track(ROUTES[1], 101, started))
     _assert_drive_labels(http, keys, drive_ids[1], None)
     fourth = _build(http, keys, area_id)
-    assert fourth["status"] == "succeeded" and fourth["result"]["version"] == 3
-    _assert_drive_labels(http, keys, drive_ids[1], (area_id, 3))
+    assert fourth["status"] == "succeeded" and fourth["result"]["version"] == 4
+    _assert_drive_labels(http, keys, drive_ids[1], (area_id, 4))
 
 
 def _assert_drive_labels(

@@ -122,6 +122,18 @@ def _stored_keys(session: Session, drive_ids: list[str]) -> dict[str, str]:
     return keys
 
 
+def _state_keys(session: Session, drive_ids: list[str]) -> set[str]:
+    """The build state of every map version built from one of the drives: it holds their
+    passes (what the next build would update), so it goes with any of them."""
+    keys = set()
+    for version in session.scalars(select(MapVersion)):
+        if set(drive_ids) & set(version.drive_ids):
+            state = [e for name, e in version.files.items() if name.startswith("build/")]
+            assert state, "a map version keeps its build state"
+            keys |= {e["storage_key"] for e in state}
+    return keys
+
+
 def _new_drive(http: httpx.Client, keys: FleetKeys, device_id: str, minute: int) -> str:
     started = datetime(2026, 5, 1, 8, minute, tzinfo=UTC).isoformat()
     body = drive_body(device_id=device_id, started_at=started)
@@ -215,6 +227,7 @@ def test_deleting_a_devices_drives_leaves_nothing_of_them(
         assert f"labels-{gone[0]}.npz" in version.files  # the map refined its labels
         doomed = _stored_keys(session, gone)
         survivors = _stored_keys(session, [*kept, twin])
+        state = _state_keys(session, gone)
         shared = {
             b.storage_key
             for b in session.scalars(
@@ -233,7 +246,7 @@ def test_deleting_a_devices_drives_leaves_nothing_of_them(
     root = _blob_root(settings)
     before = _listing(root)
     assert shared and shared <= set(doomed) & set(survivors)
-    removable = set(doomed) - set(survivors)
+    removable = (set(doomed) - set(survivors)) | state
     assert removable and removable <= before and set(survivors) <= before
     assert any("/frames" in k or k.endswith("labels.npz") for k in removable)
 
