@@ -153,40 +153,54 @@ def _mark_annotated(settings: Settings, drive_id: str, track: Track) -> None:
     engine.dispose()
 
 
+def _upload_one(
+    http: httpx.Client,
+    keys: FleetKeys,
+    settings: Settings,
+    i: int,
+    route: list[str],
+    started: datetime,
+    bias_m: tuple[float, float] = (0.0, 0.0),
+) -> str:
+    """Drive i of the route uploaded by tus and marked annotated; its id."""
+    drive = http.post(
+        "/v1/drives", json=drive_body(started_at=started.isoformat()), headers=keys.headers()
+    ).json()
+    track = gps_track(route, i, started.timestamp(), bias_m)
+    resp = tus.upload(http, keys.headers(), drive["id"], "gps", write_track_csv(track), f"d{i}.csv")
+    assert resp.status_code == 204, resp.text
+    _mark_annotated(settings, drive["id"], track)
+    return str(drive["id"])
+
+
 def upload_drives(http: httpx.Client, keys: FleetKeys, settings: Settings) -> list[str]:
-    ids = []
-    for i, route in enumerate(ROUTES * 2):  # twice, fresh noise: >= 5 passes per fork
-        started = datetime(2026, 5, 1, 8, i, tzinfo=UTC)
-        drive = http.post(
-            "/v1/drives", json=drive_body(started_at=started.isoformat()), headers=keys.headers()
-        ).json()
-        track = gps_track(route, i, started.timestamp(), BIASED.get(i, (0.0, 0.0)))
-        resp = tus.upload(
-            http, keys.headers(), drive["id"], "gps", write_track_csv(track), f"d{i}.csv"
+    return [  # twice, fresh noise: >= 5 passes per fork
+        _upload_one(
+            http,
+            keys,
+            settings,
+            i,
+            route,
+            datetime(2026, 5, 1, 8, i, tzinfo=UTC),
+            BIASED.get(i, (0.0, 0.0)),
         )
-        assert resp.status_code == 204, resp.text
-        _mark_annotated(settings, drive["id"], track)
-        ids.append(drive["id"])
-    return ids
+        for i, route in enumerate(ROUTES * 2)
+    ]
 
 
 def _upload_more(http: httpx.Client, keys: FleetKeys, settings: Settings, n: int) -> list[str]:
     """n more annotated drives of the routes, with noise of their own."""
-    ids = []
-    for k in range(n):
-        i = len(ROUTES) * 2 + k
-        started = datetime(2026, 5, 2, 8, k, tzinfo=UTC)
-        drive = http.post(
-            "/v1/drives", json=drive_body(started_at=started.isoformat()), headers=keys.headers()
-        ).json()
-        track = gps_track(ROUTES[k % len(ROUTES)], i, started.timestamp())
-        resp = tus.upload(
-            http, keys.headers(), drive["id"], "gps", write_track_csv(track), f"d{i}.csv"
+    return [
+        _upload_one(
+            http,
+            keys,
+            settings,
+            len(ROUTES) * 2 + k,
+            ROUTES[k % len(ROUTES)],
+            datetime(2026, 5, 2, 8, k, tzinfo=UTC),
         )
-        assert resp.status_code == 204, resp.text
-        _mark_annotated(settings, drive["id"], track)
-        ids.append(drive["id"])
-    return ids
+        for k in range(n)
+    ]
 
 
 def _build(http: httpx.Client, keys: FleetKeys, area_id: str) -> dict[str, Any]:
