@@ -2,7 +2,9 @@
 
 The build itself is `ml.roadmap.build.build_area_map`; this handler reads the area's rows,
 downloads the drives' tracks and labels, calls it, uploads what it wrote and records the
-version (DESIGN.md: a handler downloads, calls one ml step, uploads and writes rows).
+version (DESIGN.md: a handler downloads, calls one ml step, uploads and writes rows). When the
+latest version kept its build state (`build/...` files), the build updates it: the drives it
+refined keep their refined labels, whose labels are then not downloaded.
 """
 
 import hashlib

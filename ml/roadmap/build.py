@@ -2,9 +2,11 @@
 
 drives' GPS tracks (+ their GPS-only labels) + the area's nodes + its frame -> under out_dir:
 the map document, its centreline GeoJSON and PNG, each drive's estimated slow GPS error
-(corrections.npz), each drive's labels refined by the map (refined/<drive>.npz), and
-result.json (stats, node proposals, which labels each refined file came from). Written to a
-temp name and renamed; a rerun for the same inputs and config returns at once.
+(corrections.npz), each drive's labels refined by the map (refined/<drive>.npz), the state the
+next build updates this one from (state/, ml.roadmap.update), and result.json (stats, node
+proposals, which labels each refined file came from). Written to a temp name and renamed; a
+rerun for the same inputs and config returns at once. Given an earlier build of the area
+(`previous`) that saw a subset of the drives, the build updates it instead of starting over.
 
 Node ids: proposals near a node the area already knows keep its id; the others are named
 `n<k>` from `AreaNodes.next_node_number` up, so the caller's counter of ids handed out moves
