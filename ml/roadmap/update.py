@@ -209,13 +209,13 @@ def update_fits(
 ) -> tuple[MapFit, UpdateStats]:
     """The map of the state's passes plus the new ones (the module comment).
 
-    nodes: the map's nodes now (the build's proposals or the admin's, and waypoints); the
-    state's branch nodes are kept where no node covers them, and new ones are added where new
-    rare roads leave confirmed ones (config.branch). Returns the MapFit of every pass (its
-    aligned: the new passes only) and what was done again.
+    nodes: the map's nodes now (the build's proposals or the admin's, and waypoints). As a
+    build from scratch does (align.build_map_fit), the fits between those nodes alone say
+    where rare roads leave confirmed ones (config.branch), and the passes are bucketed and
+    fitted again with branch nodes there: the previous build's branch nodes count as nodes
+    that went, and those found now as nodes that appeared. Returns the MapFit of every pass
+    (its aligned: the new passes only) and what was done again.
     """
-    kept = [n for n in state.nodes.nodes if _BRANCH.fullmatch(n.node_id)]
-    nodes = NodeIndex.build([*nodes.nodes, *_uncovered(nodes, kept)])
     fit, stats = _update_once(state, new_xy_m, nodes, config)
     if config.branch is not None:
         points = branch_points(
@@ -225,13 +225,6 @@ def update_fits(
             nodes = with_branch_nodes(nodes, points, config.branch.radius_m)
             fit, stats = _update_once(state, new_xy_m, nodes, config)
     return replace(fit, road_map=finish_map(fit.fits, nodes, config)), stats
-
-
-def _uncovered(nodes: NodeIndex, extra: list[Intersection]) -> list[Intersection]:
-    if not extra:
-        return []
-    c, r = nodes.centres_m, nodes.radii_m
-    return [e for e in extra if np.all(np.hypot(*(c - [e.x_m, e.y_m]).T) > r + e.radius_m)]
 
 
 def _update_once(
