@@ -222,13 +222,17 @@ def _sha256_file(path: Path) -> str:
 
 
 def _input_key(
-    conf: AreaMapConfig, drives: Sequence[AreaDrive], nodes: AreaNodes, area: AreaFrame
+    conf: AreaMapConfig,
+    drives: Sequence[AreaDrive],
+    nodes: AreaNodes,
+    area: AreaFrame,
+    track_sha: dict[str, str],
 ) -> str:
     digest = hashlib.sha256()
     digest.update(repr((conf, nodes, area.area_id, area.box_m, area.frame.to_dict())).encode())
     for drive in drives:
         digest.update(f"{drive.drive_id}:".encode())
-        digest.update(hashlib.sha256(write_track_csv(drive.track)).digest())
+        digest.update(bytes.fromhex(track_sha[drive.drive_id]))
         if drive.labels_path is not None and drive.report_path is not None:
             digest.update(f"{_sha256_file(drive.labels_path)}:".encode())
             digest.update(_sha256_file(drive.report_path).encode())
@@ -380,8 +384,9 @@ def _compat_key(conf: AreaMapConfig, nodes: AreaNodes, area: AreaFrame) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
 
 
-def _track_sha(drive: AreaDrive) -> str:
-    return hashlib.sha256(write_track_csv(drive.track)).hexdigest()
+def _track_shas(drives: Sequence[AreaDrive]) -> dict[str, str]:
+    """sha256 of each drive's normalized track: the input key's and the state's identity."""
+    return {d.drive_id: hashlib.sha256(write_track_csv(d.track)).hexdigest() for d in drives}
 
 
 @dataclass(frozen=True, eq=False)
@@ -402,13 +407,13 @@ def can_update(
 ) -> bool:
     """Whether build_area_map would update the build in `previous` rather than start from
     scratch (the drives' tracks are what it compares; their labels are not read)."""
-    return _usable_previous(previous, conf, drives, nodes, area) is not None
+    return _usable_previous(previous, conf, _track_shas(drives), nodes, area) is not None
 
 
 def _usable_previous(
     previous: Path | None,
     conf: AreaMapConfig,
-    drives: Sequence[AreaDrive],
+    track_sha: dict[str, str],
     nodes: AreaNodes,
     area: AreaFrame,
 ) -> _Previous | None:
@@ -422,8 +427,7 @@ def _usable_previous(
     state = load_state(previous)
     if state is None or state.compat_key != _compat_key(conf, nodes, area):
         return None
-    here = {d.drive_id: d for d in drives}
-    if any(i not in here or _track_sha(here[i]) != sha for i, sha in state.drives.items()):
+    if any(track_sha.get(i) != sha for i, sha in state.drives.items()):
         return None
     return _Previous(Path(previous), state, AreaMapResult.load(previous))
 
@@ -468,6 +472,7 @@ def _build_into(
     area: AreaFrame,
     tmp: Path,
     say: Progress,
+    track_sha: dict[str, str],
     previous: _Previous | None = None,
 ) -> dict[str, Any]:
     """The map's files under tmp; returns result.json's content (without the input key).
@@ -558,7 +563,7 @@ def _build_into(
     stats["refined_labels"] = counts
     state = BuildState(
         compat_key=_compat_key(conf, nodes, area),
-        drives={**seen, **{d.drive_id: _track_sha(d) for d in new_drives}},
+        drives={**seen, **{d.drive_id: track_sha[d.drive_id] for d in new_drives}},
         owners=owners,
         aligned_xy_m=all_aligned,
         sequences=fit.sequences,
@@ -599,7 +604,8 @@ def build_area_map(
     out_dir = Path(out_dir)
     if not tracks:
         raise AreaMapError(f"area {frame.area_id}: no drives to build a map from")
-    key = _input_key(conf, tracks, nodes, frame)
+    track_sha = _track_shas(tracks)
+    key = _input_key(conf, tracks, nodes, frame, track_sha)
     result_path = out_dir / RESULT
     if result_path.is_file() and json.loads(result_path.read_text()).get("input_key") == key:
         return out_dir
@@ -608,8 +614,9 @@ def build_area_map(
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        base = _usable_previous(previous, conf, tracks, nodes, frame)
-        result = {"input_key": key, **_build_into(conf, tracks, nodes, frame, tmp, say, base)}
+        base = _usable_previous(previous, conf, track_sha, nodes, frame)
+        built = _build_into(conf, tracks, nodes, frame, tmp, say, track_sha, base)
+        result = {"input_key": key, **built}
         (tmp / RESULT).write_text(json.dumps(result, indent=1, sort_keys=True))
         if out_dir.exists():
             shutil.rmtree(out_dir)
